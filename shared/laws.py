@@ -1,0 +1,118 @@
+"""The update laws of the paper, once. The reference simulator and the agent processes call these.
+
+Every function works on a *batch* of G followers of equal sizes (leading axis G); an agent process
+calls them with G = 1. ``np.matmul`` on stacked arrays computes each slice with the same kernel
+whatever G is, so a distributed run reproduces the simulator to the last bit (tested in
+``tests/test_laws.py``; the exactness tests allow 1e-12).
+
+Shapes: n_i = n, leader n0, inputs m, outputs q. Step k -> k+1 for follower i:
+
+    y_i(k)    = C_i x_i(k)
+    u_i(k)    = K1_i x_i(k) + K2_i w_i(k)                  (state feedback, con-obs-1)
+              = K1_i eta_i(k) + K2_i w_i(k)                (output feedback, con-obs-2)
+    x_i(k+1)  = A_i x_i(k) + B_i u_i(k)
+    eta_i(k+1)= (A_i - K3_i C_i) eta_i(k) + B_i u_i(k) + K3_i y_i(k)
+    w_vi(k)   = sum_j a_ij(k) (w_j(k) - w_i(k)),  w_0 = x_0,  summed in ``graphs.neighbours`` order
+    w_i(k+1)  = A_0 w_i(k) + mu A_0 w_vi(k)
+    x_0(k+1)  = A_0 x_0(k)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """M x per batch element: M (G, r, c) or (r, c), x (G, c) -> (G, r)."""
+    return np.matmul(M, x[..., None])[..., 0]
+
+
+def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """y = C x: C (G, q, n), x (G, n) -> (G, q)."""
+    return matvec(C, x)
+
+
+def control(K1: np.ndarray, K2: np.ndarray, z: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """u = K1 z + K2 w, z = x (state feedback) or eta (output feedback). -> (G, m)."""
+    return matvec(K1, z) + matvec(K2, w)
+
+
+def plant_step(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x(k+1) = A x + B u. -> (G, n)."""
+    return matvec(A, x) + matvec(B, u)
+
+
+def local_observer_step(F: np.ndarray, B: np.ndarray, K3: np.ndarray, eta: np.ndarray,
+                        u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """eta(k+1) = F eta + B u + K3 y with F = A - K3 C. -> (G, n)."""
+    return matvec(F, eta) + matvec(B, u) + matvec(K3, y)
+
+
+def consensus_term(w_self: np.ndarray, w_nbrs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """w_v = sum_s mask[s] (w_nbrs[s] - w_self), summed slot by slot in slot order.
+
+    w_self (G, n0); w_nbrs (G, D, n0); mask (G, D) bool (False pads a slot). Adding a padded slot
+    adds exactly 0.0, so padding does not change a single bit of the sum.
+    """
+    acc = np.zeros_like(w_self)
+    for s in range(w_nbrs.shape[1]):
+        acc = acc + np.where(mask[:, s, None], w_nbrs[:, s, :] - w_self, 0.0)
+    return acc
+
+
+def distributed_observer_step(A0: np.ndarray, mu: float, w: np.ndarray, wv: np.ndarray) -> np.ndarray:
+    """w(k+1) = A0 w + mu A0 w_v. A0 (n0, n0), w and wv (G, n0)."""
+    return matvec(A0, w) + mu * matvec(A0, wv)
+
+
+def leader_step(A0: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """x0(k+1) = A0 x0: x0 (G, n0) (G = 1 for the leader)."""
+    return matvec(A0, x0)
+
+
+@dataclass(frozen=True, eq=False)
+class FollowerBatch:
+    """Model and gains of G followers with equal (n, m, q), stacked on axis 0."""
+
+    A: np.ndarray   # (G, n, n)
+    B: np.ndarray   # (G, n, m)
+    C: np.ndarray   # (G, q, n)
+    K1: np.ndarray  # (G, m, n)
+    K2: np.ndarray  # (G, m, n0)
+    K3: np.ndarray  # (G, n, q); zeros under state feedback
+    F: np.ndarray   # (G, n, n) = A - K3 C
+
+    @staticmethod
+    def stack(models: list[tuple[np.ndarray, ...]]) -> "FollowerBatch":
+        """From [(A, B, C, K1, K2, K3), ...] of equal shapes."""
+        A, B, C, K1, K2, K3 = (np.ascontiguousarray(np.stack(a)) for a in zip(*models))
+        F = np.ascontiguousarray(A - np.matmul(K3, C))
+        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F)
+
+
+@dataclass(frozen=True, eq=False)
+class StepOut:
+    """What one step emits at time k (before advancing)."""
+
+    y: np.ndarray  # (G, q)
+    u: np.ndarray  # (G, m)
+
+
+def follower_emit(fb: FollowerBatch, output_feedback: bool, x: np.ndarray, eta: np.ndarray,
+                  w: np.ndarray) -> StepOut:
+    """y(k) and u(k) from the state at step k (needs no neighbour data)."""
+    y = output(fb.C, x)
+    u = control(fb.K1, fb.K2, eta if output_feedback else x, w)
+    return StepOut(y=y, u=u)
+
+
+def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, mu: float,
+                     x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut,
+                     wv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, eta, w) at k+1 from the state at k, what it emitted, and the consensus term w_v(k)."""
+    x_next = plant_step(fb.A, fb.B, x, out.u)
+    eta_next = local_observer_step(fb.F, fb.B, fb.K3, eta, out.u, out.y) if output_feedback else eta
+    w_next = distributed_observer_step(A0, mu, w, wv)
+    return x_next, eta_next, w_next
