@@ -1,7 +1,7 @@
 """The update laws of the paper, once. The reference simulator and the agent processes call these.
 
 Every function works on a *batch* of G followers of equal sizes (leading axis G); an agent process
-calls them with G = 1. ``np.matmul`` on stacked arrays computes each slice with the same kernel
+calls them with G = 1. ``np.matvec`` on stacked arrays computes each slice with the same kernel
 whatever G is, so a distributed run reproduces the simulator to the last bit (tested in
 ``tests/test_laws.py``; the exactness tests allow 1e-12).
 
@@ -25,8 +25,11 @@ import numpy as np
 
 
 def matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """M x per batch element: M (G, r, c) or (r, c), x (G, c) -> (G, r)."""
-    return np.matmul(M, x[..., None])[..., 0]
+    """M x per batch element: M (G, r, c) or (r, c), x (G, c) -> (G, r).
+
+    ``np.matvec`` (numpy >= 2.2) computes every slice with the same kernel whatever G is.
+    """
+    return np.matvec(M, x)
 
 
 def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -50,15 +53,20 @@ def local_observer_step(F: np.ndarray, B: np.ndarray, K3: np.ndarray, eta: np.nd
     return matvec(F, eta) + matvec(B, u) + matvec(K3, y)
 
 
-def consensus_term(w_self: np.ndarray, w_nbrs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def consensus_term(w_self: np.ndarray, w_nbrs: np.ndarray, mask: np.ndarray | None = None,
+                   full_slots: int | None = None) -> np.ndarray:
     """w_v = sum_s mask[s] (w_nbrs[s] - w_self), summed slot by slot in slot order.
 
-    w_self (G, n0); w_nbrs (G, D, n0); mask (G, D) bool (False pads a slot). Adding a padded slot
-    adds exactly 0.0, so padding does not change a single bit of the sum.
+    w_self (G, n0); w_nbrs (G, D, n0); mask (G, D) bool, False pads a slot (None: all valid).
+    ``full_slots``: the leading slots known valid for every row (they skip the mask). Adding a
+    padded slot adds exactly 0.0, so padding does not change a single bit of the sum.
     """
+    D = w_nbrs.shape[1]
+    full = D if mask is None else (0 if full_slots is None else full_slots)
     acc = np.zeros_like(w_self)
-    for s in range(w_nbrs.shape[1]):
-        acc = acc + np.where(mask[:, s, None], w_nbrs[:, s, :] - w_self, 0.0)
+    for s in range(D):
+        d = w_nbrs[:, s, :] - w_self
+        acc = acc + (d if s < full else np.where(mask[:, s, None], d, 0.0))
     return acc
 
 

@@ -1,0 +1,77 @@
+"""The update laws: batch independence (what makes distributed == simulated) and closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from poscon.shared import laws
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 6), st.integers(2, 300), st.integers(0, 2**31))
+def test_matvec_slices_do_not_depend_on_batch_size(r, c, G, seed):
+    rng = np.random.default_rng(seed)
+    M, x, A = rng.normal(size=(G, r, c)), rng.normal(size=(G, c)), rng.normal(size=(r, c))
+    full, shared = laws.matvec(M, x), laws.matvec(A, x)
+    for g in {0, G // 2, G - 1}:
+        assert np.array_equal(laws.matvec(M[g:g + 1], x[g:g + 1])[0], full[g])
+        assert np.array_equal(laws.matvec(A, x[g:g + 1])[0], shared[g])
+        assert np.allclose(full[g], M[g] @ x[g], rtol=1e-14, atol=1e-14)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 6), st.integers(0, 2**31))
+def test_consensus_padding_adds_nothing(n0, D, seed):
+    rng = np.random.default_rng(seed)
+    G = 7
+    w = rng.normal(size=(G, n0))
+    nb = rng.normal(size=(G, D, n0))
+    mask = rng.random((G, D)) < 0.6
+    mask = np.sort(mask, axis=1)[:, ::-1]  # valid slots first, like the simulator's tables
+    full = int(mask.all(axis=0).sum()) if mask.all(axis=0).any() else 0
+    got = laws.consensus_term(w, nb, mask, full)
+    for g in range(G):
+        valid = nb[g, mask[g]]
+        # the agent's call: only its real neighbours, no mask
+        alone = laws.consensus_term(w[g:g + 1], valid[None], None)
+        assert np.array_equal(alone[0], got[g])
+        ref = sum((v - w[g] for v in valid), np.zeros(n0))
+        assert np.allclose(got[g], ref, rtol=0, atol=1e-12)
+
+
+def test_scalar_closed_form():
+    """One scalar follower hearing a constant leader: w~(k) = (1-mu)^k c and
+    x(k) = c + lam^k (x(0) - c) - K2 c (lam^k - rho^k) / (lam - rho) with lam = a + K1, rho = 1 - mu."""
+    a, b, k1, mu, c, x_init = 0.7, 1.0, -0.3, 0.25, 2.0, 5.0
+    X, U = 1.0, (1 - a) / b
+    k2 = U - k1 * X
+    fb = laws.FollowerBatch.stack([(np.array([[a]]), np.array([[b]]), np.array([[1.0]]),
+                                    np.array([[k1]]), np.array([[k2]]), np.zeros((1, 1)))])
+    A0 = np.array([[1.0]])
+    x, w, x0 = np.array([[x_init]]), np.zeros((1, 1)), np.array([[c]])
+    lam, rho = a + k1, 1 - mu
+    for k in range(60):
+        x_ref = c + lam**k * (x_init - c) - k2 * c * (lam**k - rho**k) / (lam - rho)
+        assert abs(x[0, 0] - x_ref) < 1e-12
+        assert abs(w[0, 0] - c * (1 - rho**k)) < 1e-12
+        out = laws.follower_emit(fb, False, x, x, w)
+        wv = laws.consensus_term(w, x0[:, None, :], None)
+        x, _, w = laws.follower_advance(fb, False, A0, mu, x, x, w, out, wv)
+        x0 = laws.leader_step(A0, x0)
+
+
+def test_output_feedback_error_dynamics():
+    """x - eta evolves by (A - K3 C) alone (the proof of Theorem 2), whatever the input."""
+    rng = np.random.default_rng(3)
+    A, B, C = rng.random((3, 3)) * 0.3, rng.random((3, 1)), rng.random((1, 3))
+    K1, K2, K3 = -rng.random((1, 3)), rng.random((1, 2)), rng.random((3, 1)) * 0.1
+    fb = laws.FollowerBatch.stack([(A, B, C, K1, K2, K3)])
+    x, eta, w = rng.random((1, 3)), np.zeros((1, 3)), rng.random((1, 2))
+    A0 = np.eye(2)
+    for _ in range(30):
+        out = laws.follower_emit(fb, True, x, eta, w)
+        xn, en, wn = laws.follower_advance(fb, True, A0, 0.1, x, eta, w, out, rng.random((1, 2)))
+        assert np.allclose(xn - en, ((A - K3 @ C) @ (x - eta)[0])[None], atol=1e-12)
+        x, eta, w = xn, en, wn
