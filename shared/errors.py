@@ -34,6 +34,7 @@ class DesignError(PosconError):
         self.agent = agent
         self.condition = condition
         self.value = value
+        self.detail = detail
         who = f"follower {agent}" if agent is not None else "scenario"
         num = f" (value {value:.6g})" if value is not None else ""
         super().__init__(f"{who}: {condition}{num}" + (f": {detail}" if detail else ""))

@@ -5,7 +5,7 @@ solvers (scipy, cvxpy) that ``design`` needs to compute it.
 
 ``design.json``::
 
-    {"mu": 0.3, "controller": "output", "method": "lp",
+    {"mu": 0.3, "controller": "output", "method": "lp", "P0": [1, 1, 1],
      "followers": {"1": {"K1": [[..]], "K2": [[..]], "K3": [[..]], "X": [[..]], "U": [[..]],
                          "source": "designed" | "given"}, ...}}
 """
@@ -47,6 +47,8 @@ class Design:
     followers: dict[int, FollowerGains]
     method: str = "lp"
     controller: str = "output"
+    P0: np.ndarray | None = None
+    """(n0,) diagonal of the Assumption 1 certificate P0, for the Lyapunov function of the summary."""
 
     def for_follower(self, fid: int) -> FollowerGains:
         try:
@@ -60,6 +62,7 @@ def design_to_dict(d: Design) -> dict[str, Any]:
         "mu": float(d.mu),
         "controller": d.controller,
         "method": d.method,
+        **({"P0": d.P0.tolist()} if d.P0 is not None else {}),
         "followers": {
             str(fid): {
                 "K1": g.K1.tolist(), "K2": g.K2.tolist(), "K3": g.K3.tolist(),
@@ -118,8 +121,13 @@ def design_from_dict(data: Any, sc: Scenario, source: str = "design.json") -> De
     extra = sorted(set(fl) - {str(f.id) for f in sc.followers})
     if extra:
         raise ScenarioError(f"{source}: followers", f"unknown follower {extra[0]!r}")
+    P0 = None
+    if data.get("P0") is not None:
+        P0 = _mat(f"{source}: P0", [data["P0"]], (1, n0))[0]
+        if (P0 <= 0).any():
+            raise ScenarioError(f"{source}: P0", "must be positive")
     return Design(mu=float(mu), followers=out, method=str(data.get("method", "lp")),
-                  controller=str(data.get("controller", sc.controller)))
+                  controller=str(data.get("controller", sc.controller)), P0=P0)
 
 
 def read_design(path: Path, sc: Scenario) -> Design:

@@ -243,6 +243,8 @@ def write_run_dir(out_dir: str | Path, sc: Scenario, design: Design, traj: Traje
     tmp = out / "scenario.toml.tmp"
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(out / "scenario.toml")
+    if P0 is None and design.P0 is not None:
+        P0 = np.diag(design.P0)
     summary = summarize(traj, P0)
     summary["scenario"] = sc.name
     summary["gains"] = {str(f): g.source for f, g in sorted(design.followers.items())}

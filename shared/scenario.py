@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -143,11 +144,16 @@ class Scenario:
     def N(self) -> int:
         return len(self.followers)
 
+    @cached_property
+    def _by_id(self) -> dict[int, Follower]:
+        return {f.id: f for f in self.followers}
+
     def follower(self, fid: int) -> Follower:
-        for f in self.followers:
-            if f.id == fid:
-                return f
-        raise ScenarioError(self.source, f"no follower with id {fid} (ids: {list(self.ids)})")
+        """The follower with this id (O(1): 10,000-follower scenarios look followers up often)."""
+        try:
+            return self._by_id[fid]
+        except KeyError:
+            raise ScenarioError(self.source, f"no follower with id {fid} (ids: {list(self.ids)[:20]})") from None
 
     def graph_index(self, name: str) -> int:
         for p, g in enumerate(self.graphs):
