@@ -42,6 +42,15 @@ def neighbours(g: Graph, fid: int) -> tuple[int, ...]:
     return ((0,) if fid in g.leader else ()) + tuple(nb)
 
 
+def neighbour_lists(g: Graph, ids: tuple[int, ...]) -> dict[int, tuple[int, ...]]:
+    """``neighbours(g, i)`` for every follower at once, in O(|arcs|) (for large N)."""
+    lead = set(g.leader)
+    heard: dict[int, list[int]] = {i: [] for i in ids}
+    for s, r in g.arcs:
+        heard[r].append(s)
+    return {i: ((0,) if i in lead else ()) + tuple(sorted(heard[i])) for i in ids}
+
+
 def possible_neighbours(sc: Scenario, fid: int) -> tuple[int, ...]:
     """Every agent ``fid`` may receive from in any graph (what a follower subscribes to)."""
     return tuple(sorted({j for g in sc.graphs for j in neighbours(g, fid)}))

@@ -13,7 +13,10 @@ Shapes: n_i = n, leader n0, inputs m, outputs q. Step k -> k+1 for follower i:
     x_i(k+1)  = A_i x_i(k) + B_i u_i(k)
     eta_i(k+1)= (A_i - K3_i C_i) eta_i(k) + B_i u_i(k) + K3_i y_i(k)
     w_vi(k)   = sum_j a_ij(k) (w_j(k) - w_i(k)),  w_0 = x_0,  summed in ``graphs.neighbours`` order
-    w_i(k+1)  = A_0 w_i(k) + mu A_0 w_vi(k)
+    w_i(k+1)  = A_0 w_i(k) + mu A_0 w_vi(k)  computed as  A_0 (w_i(k) + mu w_vi(k))
+
+Each sum of products is one product with a block matrix (``FollowerBatch.AB`` = [A B], ...): the
+same law, one kernel call instead of two or three.
     x_0(k+1)  = A_0 x_0(k)
 """
 
@@ -37,42 +40,41 @@ def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
     return matvec(C, x)
 
 
-def control(K1: np.ndarray, K2: np.ndarray, z: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """u = K1 z + K2 w, z = x (state feedback) or eta (output feedback). -> (G, m)."""
-    return matvec(K1, z) + matvec(K2, w)
+def control(fb: "FollowerBatch", z: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """u = K1 z + K2 w = [K1 K2] [z; w], z = x (state feedback) or eta (output feedback). -> (G, m)."""
+    return matvec(fb.K12, np.concatenate((z, w), axis=-1))
 
 
-def plant_step(A: np.ndarray, B: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x(k+1) = A x + B u. -> (G, n)."""
-    return matvec(A, x) + matvec(B, u)
+def plant_step(fb: "FollowerBatch", x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x(k+1) = A x + B u = [A B] [x; u]. -> (G, n)."""
+    return matvec(fb.AB, np.concatenate((x, u), axis=-1))
 
 
-def local_observer_step(F: np.ndarray, B: np.ndarray, K3: np.ndarray, eta: np.ndarray,
-                        u: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """eta(k+1) = F eta + B u + K3 y with F = A - K3 C. -> (G, n)."""
-    return matvec(F, eta) + matvec(B, u) + matvec(K3, y)
+def local_observer_step(fb: "FollowerBatch", eta: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """eta(k+1) = (A - K3 C) eta + B u + K3 y = [F B K3] [eta; u; y]. -> (G, n)."""
+    return matvec(fb.FBK3, np.concatenate((eta, u, y), axis=-1))
 
 
-def consensus_term(w_self: np.ndarray, w_nbrs: np.ndarray, mask: np.ndarray | None = None,
-                   full_slots: int | None = None) -> np.ndarray:
-    """w_v = sum_s mask[s] (w_nbrs[s] - w_self), summed slot by slot in slot order.
+def consensus_term(w_self: np.ndarray, slots: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    """w_v = sum_s (w_nbr[s] - w_self), summed slot by slot in slot order (``graphs.neighbours``).
 
-    w_self (G, n0); w_nbrs (G, D, n0); mask (G, D) bool, False pads a slot (None: all valid).
-    ``full_slots``: the leading slots known valid for every row (they skip the mask). Adding a
-    padded slot adds exactly 0.0, so padding does not change a single bit of the sum.
+    w_self (G, n0), rows sorted by non-increasing neighbour count; ``slots[s]`` (c_s, n0) holds the
+    s-th neighbour of the first c_s rows (c_0 >= c_1 >= ...). An agent calls this with G = 1 and
+    one (1, n0) array per neighbour (or one (1, D, n0) array); the simulator with all followers,
+    O(edges) work per step.
     """
-    D = w_nbrs.shape[1]
-    full = D if mask is None else (0 if full_slots is None else full_slots)
+    if isinstance(slots, np.ndarray):  # (G, D, n0): every row has D neighbours
+        slots = [slots[:, s, :] for s in range(slots.shape[1])]
     acc = np.zeros_like(w_self)
-    for s in range(D):
-        d = w_nbrs[:, s, :] - w_self
-        acc = acc + (d if s < full else np.where(mask[:, s, None], d, 0.0))
+    for nb in slots:
+        c = len(nb)
+        acc[:c] += nb - w_self[:c]
     return acc
 
 
 def distributed_observer_step(A0: np.ndarray, mu: float, w: np.ndarray, wv: np.ndarray) -> np.ndarray:
-    """w(k+1) = A0 w + mu A0 w_v. A0 (n0, n0), w and wv (G, n0)."""
-    return matvec(A0, w) + mu * matvec(A0, wv)
+    """w(k+1) = A0 w + mu A0 w_v = A0 (w + mu w_v). A0 (n0, n0), w and wv (G, n0)."""
+    return matvec(A0, w + mu * wv)
 
 
 def leader_step(A0: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -91,13 +93,19 @@ class FollowerBatch:
     K2: np.ndarray  # (G, m, n0)
     K3: np.ndarray  # (G, n, q); zeros under state feedback
     F: np.ndarray   # (G, n, n) = A - K3 C
+    K12: np.ndarray   # (G, m, n + n0) = [K1 K2]
+    AB: np.ndarray    # (G, n, n + m) = [A B]
+    FBK3: np.ndarray  # (G, n, n + m + q) = [F B K3]
 
     @staticmethod
     def stack(models: list[tuple[np.ndarray, ...]]) -> "FollowerBatch":
-        """From [(A, B, C, K1, K2, K3), ...] of equal shapes."""
+        """From [(A, B, C, K1, K2, K3), ...] of equal shapes. The laws use the block matrices: one
+        product per law, since on large batches each product costs per slice, not per flop."""
         A, B, C, K1, K2, K3 = (np.ascontiguousarray(np.stack(a)) for a in zip(*models))
         F = np.ascontiguousarray(A - np.matmul(K3, C))
-        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F)
+        cat = lambda *ms: np.ascontiguousarray(np.concatenate(ms, axis=-1))  # noqa: E731
+        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F, K12=cat(K1, K2), AB=cat(A, B),
+                             FBK3=cat(F, B, K3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,7 +120,7 @@ def follower_emit(fb: FollowerBatch, output_feedback: bool, x: np.ndarray, eta: 
                   w: np.ndarray) -> StepOut:
     """y(k) and u(k) from the state at step k (needs no neighbour data)."""
     y = output(fb.C, x)
-    u = control(fb.K1, fb.K2, eta if output_feedback else x, w)
+    u = control(fb, eta if output_feedback else x, w)
     return StepOut(y=y, u=u)
 
 
@@ -120,7 +128,7 @@ def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, m
                      x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut,
                      wv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x, eta, w) at k+1 from the state at k, what it emitted, and the consensus term w_v(k)."""
-    x_next = plant_step(fb.A, fb.B, x, out.u)
-    eta_next = local_observer_step(fb.F, fb.B, fb.K3, eta, out.u, out.y) if output_feedback else eta
+    x_next = plant_step(fb, x, out.u)
+    eta_next = local_observer_step(fb, eta, out.u, out.y) if output_feedback else eta
     w_next = distributed_observer_step(A0, mu, w, wv)
     return x_next, eta_next, w_next

@@ -3,8 +3,8 @@
 It calls the same ``laws`` functions as the agent processes, batched: followers of equal
 (n, m, q) form one group for the plant, controller and local observer; the distributed observer
 runs for all N followers at once (every w_i has the leader's size n0). The consensus term gathers
-neighbours from padded per-graph index tables in ``graphs.neighbours`` order, so each follower's
-sum is formed in the same order as in its agent process.
+neighbours slot by slot in ``graphs.neighbours`` order, so each follower's sum is formed in the
+same order as in its agent process, with O(edges) work per step.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 
 from . import laws
 from .gains import Design
-from .graphs import neighbours
+from .graphs import neighbour_lists
 from .record import FollowerTrace, Trajectory, squeeze1
 from .scenario import Scenario, initial_states, switching_signal
 
@@ -33,27 +33,29 @@ class _Group:
 
 @dataclass(frozen=True, eq=False)
 class NeighbourTable:
-    """Padded in-neighbour lists of one graph: slot s of follower r reads row idx[r, s] of
-    [x0; w_1; ..; w_N] when mask[r, s]."""
+    """In-neighbour lists of one graph, laid out for ``laws.consensus_term``.
 
-    idx: np.ndarray   # (N, D) int
-    mask: np.ndarray  # (N, D) bool
-    full_slots: int
-    """Leading slots valid for every follower (the smallest in-degree)."""
+    Followers are visited in ``perm`` order (non-increasing neighbour count); slot s lists, for the
+    first len(slots[s]) of them, the row of their s-th neighbour in [x0; w_1; ..; w_N]."""
+
+    perm: np.ndarray           # (N,) positions on the follower axis, by non-increasing degree
+    inverse: np.ndarray        # (N,) perm's inverse
+    flat: np.ndarray           # every slot's rows, slot after slot: one gather per step
+    bounds: tuple[int, ...]    # where each slot ends in ``flat``
 
 
 def neighbour_table(sc: Scenario, p: int, order: tuple[int, ...]) -> NeighbourTable:
     """Rows in ``order`` (follower ids); row 0 of the gathered array is the leader."""
     pos = {fid: r + 1 for r, fid in enumerate(order)}
     pos[0] = 0
-    lists = [[pos[j] for j in neighbours(sc.graphs[p], fid)] for fid in order]
-    D = max(1, max(len(nb) for nb in lists))
-    idx = np.zeros((len(lists), D), dtype=np.int64)
-    mask = np.zeros((len(lists), D), dtype=bool)
-    for r, nb in enumerate(lists):
-        idx[r, : len(nb)] = nb
-        mask[r, : len(nb)] = True
-    return NeighbourTable(idx=idx, mask=mask, full_slots=min(len(nb) for nb in lists))
+    lists = neighbour_lists(sc.graphs[p], order)
+    rows = [[pos[j] for j in lists[fid]] for fid in order]
+    perm = np.array(sorted(range(len(rows)), key=lambda r: -len(rows[r])), dtype=np.int64)
+    D = len(rows[perm[0]]) if len(perm) else 0
+    slots = [np.array([rows[r][s] for r in perm if len(rows[r]) > s], dtype=np.int64) for s in range(D)]
+    flat = np.concatenate(slots) if slots else np.zeros(0, dtype=np.int64)
+    return NeighbourTable(perm=perm, inverse=np.argsort(perm), flat=flat,
+                          bounds=tuple(int(b) for b in np.cumsum([len(x) for x in slots])[:-1]))
 
 
 class Stepper:
@@ -103,12 +105,14 @@ class Stepper:
     def advance(self, p: int) -> None:
         t = self.tables[p]
         everyone = np.concatenate([self.x0, self.w])
-        wv = laws.consensus_term(self.w, everyone[t.idx], t.mask, t.full_slots)
+        # np.take: several times faster than fancy indexing for row gathers
+        slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
+        wv = laws.consensus_term(self.w.take(t.perm, axis=0), slots).take(t.inverse, axis=0)
         for gi, g in enumerate(self.groups):
             u, y = self.u[gi], self.y[gi]
             if self.output_feedback:
-                self.eta[gi] = laws.local_observer_step(g.fb.F, g.fb.B, g.fb.K3, self.eta[gi], u, y)
-            self.x[gi] = laws.plant_step(g.fb.A, g.fb.B, self.x[gi], u)
+                self.eta[gi] = laws.local_observer_step(g.fb, self.eta[gi], u, y)
+            self.x[gi] = laws.plant_step(g.fb, self.x[gi], u)
         self.w = laws.distributed_observer_step(self.A0, self.mu, self.w, wv)
         self.x0 = laws.leader_step(self.A0, self.x0)
 
@@ -182,24 +186,29 @@ def run_stats(sc: Scenario, design: Design, steps: int | None = None, seed: int 
     sig = switching_signal(sc, T, seed)
     st = Stepper(sc, design, seed)
     N = sc.N
-    min_state = np.full(N, np.inf)
     first_neg = np.full(N, -1, dtype=np.int64)
-    min_w = np.full(N, np.inf)
+    # running minima entry by entry (elementwise, cheap); reduced per follower once at the end
+    min_x = [x.copy() for x in st.x]
+    min_w = st.w.copy()
     C0 = sc.leader.C
     every = max(1, T // 100)
     for k in range(T + 1):
         st.emit()
         for gi, g in enumerate(st.groups):
-            m = st.x[gi].min(axis=1)
-            min_state[g.rows] = np.minimum(min_state[g.rows], m)
-            fn = first_neg[g.rows]  # a view: writes go through
-            fn[(m < -negative_tol) & (fn < 0)] = k
-        np.minimum(min_w, st.w.min(axis=1), out=min_w)
+            np.minimum(min_x[gi], st.x[gi], out=min_x[gi])
+            if min_x[gi].min() < -negative_tol:  # rare: only then find who went negative first
+                fn = first_neg[g.rows]  # a view: writes go through
+                fn[(st.x[gi] < -negative_tol).any(axis=1) & (fn < 0)] = k
+        np.minimum(min_w, st.w, out=min_w)
         if k == T:
             break
         st.advance(int(sig[k]))
         if progress is not None and (k % every == 0):
             progress(k, T)
+    min_state = np.empty(N)
+    for gi, g in enumerate(st.groups):
+        min_state[g.rows] = min_x[gi].min(axis=1)
+    min_w = min_w.min(axis=1)
     y0 = laws.output(C0, st.x0)[0]
     err = np.empty(N)
     for gi, g in enumerate(st.groups):

@@ -22,23 +22,22 @@ def test_matvec_slices_do_not_depend_on_batch_size(r, c, G, seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 5), st.integers(1, 6), st.integers(0, 2**31))
-def test_consensus_padding_adds_nothing(n0, D, seed):
+@given(st.integers(1, 5), st.integers(1, 40), st.integers(0, 2**31))
+def test_consensus_slots_equal_each_agents_own_sum(n0, G, seed):
+    """The simulator's slot layout gives every follower the bits its agent computes alone."""
     rng = np.random.default_rng(seed)
-    G = 7
     w = rng.normal(size=(G, n0))
-    nb = rng.normal(size=(G, D, n0))
-    mask = rng.random((G, D)) < 0.6
-    mask = np.sort(mask, axis=1)[:, ::-1]  # valid slots first, like the simulator's tables
-    full = int(mask.all(axis=0).sum()) if mask.all(axis=0).any() else 0
-    got = laws.consensus_term(w, nb, mask, full)
-    for g in range(G):
-        valid = nb[g, mask[g]]
-        # the agent's call: only its real neighbours, no mask
-        alone = laws.consensus_term(w[g:g + 1], valid[None], None)
-        assert np.array_equal(alone[0], got[g])
-        ref = sum((v - w[g] for v in valid), np.zeros(n0))
-        assert np.allclose(got[g], ref, rtol=0, atol=1e-12)
+    deg = np.sort(rng.integers(0, 6, G))[::-1]  # non-increasing, as the layout requires
+    nbrs = [rng.normal(size=(d, n0)) for d in deg]
+    slots = [np.array([nbrs[r][s] for r in range(G) if deg[r] > s]).reshape(-1, n0) for s in range(int(deg[0]))]
+    got = laws.consensus_term(w, slots)
+    for r in range(G):
+        alone = laws.consensus_term(w[r:r + 1], nbrs[r][None])  # the agent's call, (1, D, n0)
+        assert np.array_equal(alone[0], got[r])
+        ref = np.zeros(n0)
+        for v in nbrs[r]:
+            ref = ref + (v - w[r])
+        assert np.array_equal(got[r], ref)
 
 
 def test_scalar_closed_form():
@@ -57,7 +56,7 @@ def test_scalar_closed_form():
         assert abs(x[0, 0] - x_ref) < 1e-12
         assert abs(w[0, 0] - c * (1 - rho**k)) < 1e-12
         out = laws.follower_emit(fb, False, x, x, w)
-        wv = laws.consensus_term(w, x0[:, None, :], None)
+        wv = laws.consensus_term(w, x0[:, None, :])
         x, _, w = laws.follower_advance(fb, False, A0, mu, x, x, w, out, wv)
         x0 = laws.leader_step(A0, x0)
 
