@@ -60,8 +60,25 @@ def _per_agent(report: dict[str, Any], cid: str, what: str, where: str, claim: s
     return Claim(where, claim, "; ".join(parts), verdict)
 
 
+def decay(traj, window: int = 50) -> tuple[float, float]:
+    """(per-step factor of max_i |e_i| over the last ``window`` steps, max_i |e_i(T)|)."""
+    e = np.max([np.abs(f.e.reshape(len(traj.k), -1)).max(axis=1) for f in traj.followers.values()], axis=0)
+    w = min(window, len(e) - 1)
+    return float((e[-1] / e[-1 - w]) ** (1 / w)) if e[-1 - w] > 0 else 0.0, float(e[-1])
+
+
+def algorithm1_identity_gains(sc) -> dict[int, tuple[np.ndarray, float]]:
+    """K1 = -(B^T Q^-1 B)^-1 B^T Q^-1 A with Q = I, and min entry of A + B K1, per follower with a given K1."""
+    out = {}
+    for f in sc.followers:
+        if f.K1 is not None:
+            K = -np.linalg.solve(f.B.T @ f.B, f.B.T @ f.A)
+            out[f.id] = (K, float((f.A + f.B @ K).min()))
+    return out
+
+
 def claims_for(report: dict[str, Any], cop: dict[str, Any], design, runs: dict[str, dict[str, Any]],
-               mc: dict[str, Any], repaired: dict[str, Any]) -> list[Claim]:
+               mc: dict[str, Any], repaired: dict[str, Any], sc=None, traj=None) -> list[Claim]:
     out: list[Claim] = []
     lead = _checks(report, "leader.nonnegative") + _checks(report, "follower.nonnegative")
     bad = [str(c.get("agent")) for c in lead if not c["passed"]]
@@ -107,6 +124,15 @@ def claims_for(report: dict[str, Any], cop: dict[str, Any], design, runs: dict[s
                       ("gains.observer_schur", "published K3: A_i - K3_i C_i Schur"),
                       ("gains.K3_nonnegative", "published K3_i >= 0")):
         out.append(_per_agent(report, cid, "value", "Sec. 5, Algorithm 1", text))
+    if sc is not None:
+        alg = algorithm1_identity_gains(sc)
+        same = [fid for fid, (K, _) in alg.items() if np.abs(K - sc.follower(fid).K1).max() <= PRINT_TOL]
+        worst = min((m for fid, (_, m) in alg.items() if fid in same), default=float("nan"))
+        out.append(Claim("Sec. 5, Algorithm 1", "K1 was chosen by Algorithm 1 (step a: a feasible diagonal Q)",
+                         f"the published K1 of followers {', '.join(map(str, same)) or '-'} equals Algorithm 1's "
+                         f"formula with Q = I to 4 decimals; with that Q, min entry of A + B K1 = {_fmt(worst)}",
+                         "Q = I does not satisfy condition (a)" if same and worst < 0 else
+                         ("holds" if same else "not reproduced")))
     theorems_hold = all(c["passed"] for c in report["checks"] if not c["id"].startswith("lyapunov.common_linear"))
     out.append(Claim("Sec. 5", "Theorems 1 and 2 apply to the example",
                      "every hypothesis and gain property above" + (" holds" if theorems_hold else " must hold; some fail"),
@@ -121,10 +147,14 @@ def claims_for(report: dict[str, Any], cop: dict[str, Any], design, runs: dict[s
     out.append(Claim("Sec. 5, Fig. 2b", "w_2(k) stays nonnegative",
                      f"min entry of w_2 = {_fmt(f2.get('min_observer_entry'))}",
                      "holds" if f2.get("min_observer_entry") is not None and f2["min_observer_entry"] >= -1e-10 else "fails"))
+    tol = sim["tolerances"]["convergence_abs"]
+    rate, last = decay(traj) if traj is not None else (float("nan"), float("nan"))
+    more = (np.log(tol / last) / np.log(rate)) if 0 < rate < 1 and last > tol else 0.0
     out.append(Claim("Sec. 5, Fig. 3", "the tracking errors e_i converge to 0 (output feedback)",
-                     f"max |e_i(T)| = {_fmt(sim['max_final_abs_error'])} at T = {sim['steps']} (tolerance "
-                     f"{_fmt(sim['tolerances']['convergence_abs'])})",
-                     "holds" if sim["converged"] else "not reached within T at this tolerance"))
+                     f"max |e_i(T)| = {_fmt(last)} at T = {sim['steps']}, shrinking by {rate:.4f} per step over "
+                     f"the last 50 steps" + (f": about {more:.0f} more steps to reach {tol:.2g}" if more else ""),
+                     "holds" if sim["converged"] else ("converging (exponentially), not yet within tolerance at T"
+                                                       if rate < 1 else "fails")))
     mc2 = mc["followers"].get("2", {})
     out.append(Claim("Sec. 5, Fig. 4", "x_2(k) stays nonnegative",
                      f"seed {sim.get('seed')}: first negative step {_fmt(f2.get('first_negative_step'))}, min "
@@ -200,9 +230,10 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"paper-copositive {'all pass' if cop['ok'] else 'some FAIL'}")
 
     runs: dict[str, dict[str, Any]] = {}
+    trajs = {}
     for ctrl in ("output", "state"):
         s = sc.with_changes(controller=ctrl)
-        traj = simulate(s, design)
+        traj = trajs[ctrl] = simulate(s, design)
         d = out / f"simulate-{ctrl}"
         runs[ctrl] = write_run_dir(d, s, design, traj, extra_summary={"kind": "simulate", "seed": s.seed})
         runs[ctrl]["seed"] = s.seed
@@ -219,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              extra_summary={"kind": "simulate", "seed": rep_sc.seed})
     write_figures(rep_traj, out / "simulate-repaired" / "figures", title="paper-repaired")
 
-    claims = claims_for(report, cop, design, runs, mc, repaired)
+    claims = claims_for(report, cop, design, runs, mc, repaired, sc=sc, traj=trajs["output"])
     figs = "\n".join(f"![{name}](simulate-output/figures/{name}.png)" for name in
                      ("observer_error", "observer_state", "tracking_error", "plant_state", "min_state"))
     write_report(out / "REPORT.md", claims, {
