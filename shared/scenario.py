@@ -188,8 +188,11 @@ def _check_keys(ctx: _Ctx, where: str, table: dict, allowed: set[str], required:
         raise ctx.err(where, f"missing required key {missing[0]!r}")
 
 
-def _matrix(ctx: _Ctx, where: str, value: Any, shape: tuple[int | None, int | None]) -> np.ndarray:
-    """A 2-D finite float matrix from nested lists (a bare number is a 1x1 matrix)."""
+def _matrix(ctx: _Ctx, where: str, value: Any, shape: tuple[int | str | None, int | str | None]) -> np.ndarray:
+    """A 2-D finite float matrix from nested lists (a bare number is a 1x1 matrix).
+
+    ``shape`` entries: a required size, or a name (or None) for a free one, shown as such in the
+    message ("expected shape (2, m) but found (1, 2)")."""
     if isinstance(value, bool):
         raise ctx.err(where, "expected a matrix (list of rows), found a boolean")
     if isinstance(value, (int, float)):
@@ -206,9 +209,9 @@ def _matrix(ctx: _Ctx, where: str, value: Any, shape: tuple[int | None, int | No
             if not math.isfinite(v):
                 raise ctx.err(where, f"entry [{r}][{c}] is {v}, not finite")
     a = np.array(value, dtype=float)
-    want = tuple(s if s is not None else a.shape[i] for i, s in enumerate(shape))
-    if a.shape != want:
-        raise ctx.err(where, f"expected shape {want} but found {a.shape}")
+    if any(isinstance(s, int) and s != a.shape[i] for i, s in enumerate(shape)):
+        shown = ", ".join(str(s) if s is not None else "_" for s in shape)
+        raise ctx.err(where, f"expected shape ({shown}) but found {a.shape}")
     return _frozen(a)
 
 
@@ -336,7 +339,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<memory>") -> Scenario:
         if A.shape[0] != A.shape[1]:
             raise ctx.err(f"{label}: A", f"must be square, found shape {A.shape}")
         ni = A.shape[0]
-        B = _matrix(ctx, f"{label}: B", f["B"], (ni, None))
+        B = _matrix(ctx, f"{label}: B", f["B"], (ni, "m"))
         C = _matrix(ctx, f"{label}: C", f["C"], (q, ni))
         m = B.shape[1]
         K1 = _matrix(ctx, f"{label}: K1", f["K1"], (m, ni)) if "K1" in f else None

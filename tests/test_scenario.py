@@ -64,7 +64,7 @@ def test_good_file_parses():
 
 @pytest.mark.parametrize("old,new,needles", [
     # wrong shape (B of follower 2 has 3 rows, A has 2)
-    ("B = [[1], [0.5]]", "B = [[1], [0.5], [2]]", ("follower 2: B", "expected shape (2, 1) but found (3, 1)")),
+    ("B = [[1], [0.5]]", "B = [[1], [0.5], [2]]", ("follower 2: B", "expected shape (2, m) but found (3, 1)")),
     # C with the wrong number of outputs
     ("C = [[1, 1]]", "C = [[1, 1], [0, 1]]", ("follower 2: C", "expected shape (1, 2)")),
     # non-square A

@@ -62,7 +62,7 @@ def test_bad_scenario_file_names_file_field_and_agent(tmp_path):
     bad.write_text(text.replace("B = [[1.0], [2.0]]", "B = [[1.0, 2.0]]", 1))
     r = poscon("simulate", str(bad), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "bad.toml: follower 3: B: expected shape (2, 2) but found (1, 2)" in r.stderr, r.stderr
+    assert "bad.toml: follower 3: B: expected shape (2, m) but found (1, 2)" in r.stderr, r.stderr
     assert not (tmp_path / "x").exists()
 
 
