@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""Benchmark of the distributed runtime (a script, not a test): steps/s, start-up, follower RSS.
+
+    python tests/benchmarks/bench_runtime.py                 # N = 5 (paper), 20, 50; 3 repetitions
+    python tests/benchmarks/bench_runtime.py --ns 5 --windows 1,16,64 --reps 5
+    python tests/benchmarks/bench_runtime.py --helics        # also HELICS peers, same session
+
+Each run is ``poscon run SCENARIO --rerun off`` as a user would start it (launcher, clock, leader
+and followers as processes, Zenoh peers on loopback). Figures:
+
+- steps/s: T / (time from the first grant to the last complete step), from ``summary.json``;
+- start-up: from spawning ``poscon run`` to the clock's first grant (step 0), wall clock;
+- follower RSS: the largest VmRSS seen in any follower process (sampled every 50 ms);
+- load: the 1-minute load average before each run (other work on the machine skews figures).
+
+N = 20 and 50 use ``generate_scenario(N, seed=1, extra_edges=0)``: per graph a random spanning
+tree (mean degree ~2, like the HELICS ring), two graphs switched every 20 steps. HELICS numbers
+come from ``/work/shared/bench/helics/run.sh`` (or ``$HELICS_BENCH``) when ``--helics`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+TARGETS = {5: 2500, 20: 500, 50: 175}
+STARTUP_TARGETS = {5: 3.0, 50: 15.0}
+DEFAULT_STEPS = {5: 20000, 20: 5000, 50: 2000}
+HELICS = Path(os.environ.get("HELICS_BENCH", "/work/shared/bench/helics/run.sh"))
+
+
+def scenario_for(n: int, tmp: Path) -> str:
+    if n == 5:
+        return "paper"
+    from poscon.shared.generate import generate_scenario
+    from poscon.shared.scenario import dumps_scenario
+
+    sc = generate_scenario(n, seed=1, extra_edges=0, dwell=20, steps=1000)
+    path = tmp / f"bench-{n}.toml"
+    path.write_text(dumps_scenario(sc))
+    return str(path)
+
+
+def follower_rss(run_id: str) -> list[float]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+            if run_id.encode() not in cmd or b"follower" not in cmd:
+                continue
+            for line in (d / "status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    out.append(int(line.split()[1]) / 1024)
+        except OSError:
+            continue
+    return out
+
+
+def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path) -> dict:
+    run_id = "B" + uuid.uuid4().hex[:10]
+    out = tmp / run_id
+    argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
+            "--run-id", run_id, "--rerun", "off", "--quiet", "--mode", mode]
+    if window is not None:
+        argv += ["--window", str(window)]
+    load = os.getloadavg()[0]
+    t0 = time.time()
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rss = 0.0
+    while p.poll() is None:
+        rss = max([rss, *follower_rss(run_id)])
+        try:
+            p.wait(timeout=0.05)
+        except subprocess.TimeoutExpired:
+            pass
+    stdout, stderr = p.communicate()
+    try:
+        s = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {"ok": False, "error": stderr.strip()[-300:] or stdout[-300:]}
+    rt = s["runtime"]
+    return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
+            "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
+            "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "load": load, "window": rt.get("window"),
+            "mode": rt.get("mode"),
+            "error": (s.get("error") or {}).get("message")}
+
+
+def run_helics(ns: list[int], reps: int) -> str:
+    if not HELICS.is_file():
+        return f"HELICS benchmark not found at {HELICS}"
+    cmd = ["bash", str(HELICS), "--ns", ",".join(map(str, ns)), "--cores", "tcp", "--reps", str(reps)]
+    cp = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    lines = [ln for ln in cp.stdout.splitlines() if ln.startswith("helics ")]
+    return "\n".join(lines) if lines else (cp.stdout[-500:] + cp.stderr[-500:])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ns", default="5,20,50", help="follower counts (5 = the paper example)")
+    ap.add_argument("--windows", default="", help="grant windows to try, e.g. 1,16,64 (default: the clock's)")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=None, help="T (default: 20000 / 5000 / 2000 for N = 5 / 20 / 50)")
+    ap.add_argument("--mode", choices=("auto", "peer", "router"), default="auto")
+    ap.add_argument("--helics", action="store_true", help="also run the HELICS peer benchmark (tcp core)")
+    ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
+    a = ap.parse_args(argv)
+    ns = [int(x) for x in a.ns.split(",")]
+    windows = [int(x) for x in a.windows.split(",")] if a.windows else [None]
+    print(f"# poscon runtime benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}  "
+          f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME', '(poscon default)')}", flush=True)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="poscon-bench-") as td:
+        tmp = Path(td)
+        for n in ns:
+            scen = scenario_for(n, tmp)
+            steps = a.steps or DEFAULT_STEPS.get(n, 2000)
+            for w in windows:
+                runs = [one_run(scen, steps, w, a.mode, tmp) for _ in range(a.reps)]
+                ok = [r for r in runs if r["ok"]]
+                results += [dict(r, N=n, steps=steps) for r in runs]
+                if not ok:
+                    print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
+                    continue
+                rate = [r["steps_per_s"] for r in ok]
+                start = [r["startup_s"] for r in ok]
+                target = TARGETS.get(n)
+                st = STARTUP_TARGETS.get(n)
+                print(f"N={n:<3} {ok[0]['mode']:<6} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
+                      f"[{', '.join(f'{v:.0f}' for v in rate)}]"
+                      + (f" (target {target})" if target else "")
+                      + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
+                      + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60)"
+                      + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
+        if a.helics:
+            print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""The wire codec: exact round trips, and every malformed payload rejected with its reason."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from poscon.shared.errors import ProtocolError
+from poscon.shared.protocol import codec
+from poscon.shared.protocol.messages import (MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
+                                             RecordBlock, Report, Shapes, Tag)
+
+SH = Shapes(n0=3, q=1, output_feedback=True, followers={1: (3, 1), 2: (2, 1), 5: (1, 2)})
+RID = "run-1"
+
+
+def reason(fn, *args, **kw) -> str:
+    with pytest.raises(ProtocolError) as ei:
+        fn(*args, **kw)
+    return ei.value.reason
+
+
+def obs(step=4, w=(1.0, 2.0, 3.0), sender=2, run=RID) -> bytes:
+    return codec.encode(ObserverState(run_id=run, sender=sender, step=step, w=np.array(w)))
+
+
+def test_observer_round_trip_is_bit_exact():
+    w = np.array([0.1, -0.0, 1e-300])
+    m = codec.decode_observer_state(obs(w=w), SH, RID, sender=2)
+    assert (m.run_id, m.sender, m.step) == (RID, 2, 4)
+    assert m.w.tobytes() == w.tobytes()
+
+
+def test_record_block_round_trip():
+    width = SH.row_width(1)
+    assert width == 3 + 3 + 3 + 1 + 1
+    rows = np.arange(5 * width, dtype=float).reshape(5, width)
+    m = codec.decode_record_block(codec.encode(RecordBlock(run_id=RID, sender=1, first=7, rows=rows)), SH, RID, 1)
+    assert m.steps == range(7, 12) and np.array_equal(m.rows, rows)
+    w, x, eta, y, u = SH.row_slices(1)
+    assert (w, x, eta, y, u) == (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 10), slice(10, 11))
+
+
+def test_record_row_without_eta_under_state_feedback():
+    sh = Shapes(n0=3, q=1, output_feedback=False, followers={1: (2, 1)})
+    assert sh.row_width(1) == 3 + 2 + 1 + 1 and sh.row_slices(1)[2] is None
+
+
+def test_leader_grant_end_ready_report_round_trip():
+    x0 = np.arange(6.0).reshape(2, 3)
+    b = codec.decode_leader_block(codec.encode(LeaderBlock(run_id=RID, first=3, x0=x0, y0=x0[:, :1])), SH, RID)
+    assert b.steps == range(3, 5) and np.array_equal(b.x0, x0)
+    g = Grant(run_id=RID, upto=20, first=5, sigma=(0, 1, 1), window=16)
+    assert codec.decode_grant(codec.encode(g), RID, n_graphs=2) == g
+    e = End(run_id=RID, ok=False, step=12, agent="follower 3", message="gone")
+    assert codec.decode_end(codec.encode(e), RID) == e
+    r = Ready(run_id=RID, sender=0, pid=1234)
+    assert codec.decode_ready(codec.encode(r), RID, sender=0) == r
+    rep = Report(run_id=RID, sender=3, last_step=9, dropped={"not_neighbour": 2})
+    assert codec.decode_report(codec.encode(rep), RID, sender=3) == rep
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_values_are_rejected(bad):
+    assert reason(codec.decode_observer_state, obs(w=(1.0, bad, 0.0)), SH, RID, 2) == "non_finite"
+    rows = np.ones((2, SH.row_width(2)))
+    rows[1, 0] = bad
+    buf = codec.encode(RecordBlock(run_id=RID, sender=2, first=0, rows=rows))
+    assert reason(codec.decode_record_block, buf, SH, RID, 2) == "non_finite"
+
+
+def test_huge_finite_values_are_finite():
+    m = codec.decode_observer_state(obs(w=(1.7e308, -1.7e308, 1.7e308)), SH, RID, 2)
+    assert m.w[0] == 1.7e308
+
+
+def test_run_sender_version_checks():
+    assert reason(codec.decode_observer_state, obs(run="other"), SH, RID, 2) == "foreign_run"
+    assert reason(codec.decode_observer_state, obs(sender=1), SH, RID, 2) == "wrong_sender"
+    body = [VERSION + 1, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes()]
+    assert reason(codec.decode_observer_state, msgpack.packb(body), SH, RID, 2) == "version"
+
+
+@pytest.mark.parametrize("body", [
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(2).tobytes()],          # short vector
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(4).tobytes()],          # long vector
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, 4, [1.0, 2.0, 3.0]],               # list, not bin
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, True, np.ones(3).tobytes()],       # bool step
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, 4.0, np.ones(3).tobytes()],        # float step
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, -1, np.ones(3).tobytes()],         # negative step
+    [VERSION, Tag.OBSERVER_STATE, RID, 9, 4, np.ones(3).tobytes()],          # unknown follower
+    [VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes(), 0],       # extra field
+    [VERSION, Tag.GRANT, RID, 2, 4, np.ones(3).tobytes()],                   # another record type
+    {"v": 1},                                                                # a map
+])
+def test_malformed_observer_states(body):
+    assert reason(codec.decode_observer_state, msgpack.packb(body, use_bin_type=True), SH, RID, None) == "malformed"
+
+
+def test_garbage_oversize_and_limits():
+    assert reason(codec.decode_observer_state, b"\xc1\xff\x00", SH, RID, 2) == "malformed"
+    assert reason(codec.decode_observer_state, obs()[:-3], SH, RID, 2) == "malformed"
+    assert reason(codec.decode_observer_state, b"\x00" * (codec.MAX_PAYLOAD + 1), SH, RID, 2) == "malformed"
+    too_long = msgpack.packb([VERSION, Tag.GRANT, RID, 10, 0, [0] * (MAX_WINDOW + 2), 4])
+    assert reason(codec.decode_grant, too_long, RID, 2) == "malformed"
+    assert reason(codec.decode_grant, codec.encode(Grant(run_id=RID, upto=3, first=0, sigma=(0,) * 5, window=4)),
+                  RID, 2) == "malformed"  # sigma beyond upto
+    assert reason(codec.decode_grant, codec.encode(Grant(run_id=RID, upto=9, first=0, sigma=(0, 2), window=4)),
+                  RID, 2) == "malformed"  # graph index out of range
+    bad_block = LeaderBlock(run_id=RID, first=0, x0=np.ones((MAX_WINDOW + 1, 3)), y0=np.ones((MAX_WINDOW + 1, 1)))
+    assert reason(codec.decode_leader_block, codec.encode(bad_block), SH, RID) == "malformed"
+
+
+def test_encoding_out_of_range_integers_is_a_protocol_error():
+    with pytest.raises(ProtocolError):
+        codec.encode(Ready(run_id=RID, sender=2**64, pid=1))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_random_bytes_only_ever_raise_protocol_error(data):
+    for fn in (lambda b: codec.decode_observer_state(b, SH, RID, 2), lambda b: codec.decode_record_block(b, SH, RID, 1),
+               lambda b: codec.decode_leader_block(b, SH, RID), lambda b: codec.decode_grant(b, RID, 2),
+               lambda b: codec.decode_end(b, RID), lambda b: codec.decode_report(b, RID, 1)):
+        try:
+            fn(data)
+        except ProtocolError as e:
+            assert e.reason in ("malformed", "version", "non_finite", "foreign_run", "wrong_sender")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=3, max_size=3),
+       st.integers(0, 10**9))
+def test_any_finite_observer_state_round_trips(w, step):
+    m = codec.decode_observer_state(obs(step=step, w=w), SH, RID, 2)
+    assert m.step == step and m.w.tobytes() == np.array(w).tobytes()
