@@ -154,6 +154,19 @@ class TrajectoryBuilder:
         if k < self.T:
             self.u[fid][k] = u
 
+    def set_rows(self, fid: int, steps: np.ndarray, x: np.ndarray, w: np.ndarray, y: np.ndarray,
+                 u: np.ndarray, eta: np.ndarray | None = None) -> None:
+        """Many steps of one follower at once: ``steps`` (R,) ints, the arrays (R, dim). A row of
+        u at step T (which has no input) is ignored."""
+        steps = np.asarray(steps, dtype=np.int64)
+        self.x[fid][steps] = x
+        self.w[fid][steps] = w
+        self.y[fid][steps] = y
+        if self.eta is not None and eta is not None:
+            self.eta[fid][steps] = eta
+        has_u = steps < self.T
+        self.u[fid][steps[has_u]] = np.asarray(u)[has_u]
+
     def build(self, upto: int | None = None) -> Trajectory:
         K = self.T if upto is None else upto
         C0 = self.sc.leader.C
@@ -187,8 +200,11 @@ def lyapunov_values(traj: Trajectory, P0: np.ndarray | None = None) -> np.ndarra
     return V
 
 
-def summarize(traj: Trajectory, P0: np.ndarray | None = None) -> dict[str, Any]:
-    """The ``summary.json`` content (tolerances named in this module, echoed in the output)."""
+def summarize(traj: Trajectory, P0: np.ndarray | None = None, planned_steps: int | None = None) -> dict[str, Any]:
+    """The ``summary.json`` content (tolerances named in this module, echoed in the output).
+
+    ``planned_steps``: the T the run was asked for. A shorter (partial) record is marked
+    ``"complete": false`` and never reports ``converged``: convergence is judged at T only."""
     scale = max(1.0, float(np.nanmax(np.abs(traj.y0)))) if traj.y0.size else 1.0
     conv_tol = CONVERGENCE_RTOL * scale
     fol: dict[str, Any] = {}
@@ -215,14 +231,17 @@ def summarize(traj: Trajectory, P0: np.ndarray | None = None) -> dict[str, Any]:
         }
     V = lyapunov_values(traj, P0)
     mono = bool(np.all(np.diff(V) <= LYAPUNOV_RTOL * max(1.0, float(V[0])))) if len(V) > 1 else True
+    complete = planned_steps is None or traj.steps >= planned_steps
     return {
         "steps": traj.steps,
+        "planned_steps": traj.steps if planned_steps is None else planned_steps,
+        "complete": complete,
         "controller": traj.controller,
         "positivity_ok": bool(positive),
         "observer_positivity_ok": all(
             (v["min_observer_entry"] is not None and v["min_observer_entry"] >= -POSITIVITY_TOL)
             for v in fol.values()),
-        "converged": bool(worst_err <= conv_tol),
+        "converged": bool(complete and worst_err <= conv_tol),
         "lyapunov_monotone": mono,
         "max_final_abs_error": _finite_or_none(worst_err),
         "followers": fol,
@@ -233,8 +252,9 @@ def summarize(traj: Trajectory, P0: np.ndarray | None = None) -> dict[str, Any]:
 
 def write_run_dir(out_dir: str | Path, sc: Scenario, design: Design, traj: Trajectory,
                   extra_summary: dict[str, Any] | None = None, seed: int | None = None,
-                  P0: np.ndarray | None = None) -> dict[str, Any]:
-    """Write the four record files (each atomically); returns the summary written."""
+                  P0: np.ndarray | None = None, planned_steps: int | None = None) -> dict[str, Any]:
+    """Write the four record files (each atomically); returns the summary written.
+    ``planned_steps``: see ``summarize`` (a distributed run that ended early passes its T)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_trajectory(traj, out / "trajectory.npz")
@@ -245,7 +265,7 @@ def write_run_dir(out_dir: str | Path, sc: Scenario, design: Design, traj: Traje
     tmp.replace(out / "scenario.toml")
     if P0 is None and design.P0 is not None:
         P0 = np.diag(design.P0)
-    summary = summarize(traj, P0)
+    summary = summarize(traj, P0, planned_steps)
     summary["scenario"] = sc.name
     summary["gains"] = {str(f): g.source for f, g in sorted(design.followers.items())}
     summary["mu"] = design.mu
@@ -291,6 +311,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     tol = summary.get("tolerances", {})
     neg = [fid for fid, f in summary["followers"].items() if f["first_negative_step"] is not None]
     lines.append("")
+    if not summary.get("complete", True):
+        lines.append(f"PARTIAL record: steps 0..{summary['steps']} of {summary['planned_steps']}")
     lines.append("positivity:  " + ("ok, every follower state stayed >= 0" if summary["positivity_ok"] else
                                     f"VIOLATED by follower(s) {', '.join(neg)} (entries below "
                                     f"-{tol.get('positivity_abs', POSITIVITY_TOL):g})"))

@@ -153,3 +153,27 @@ def test_summary_flags_negative_states(paper):
         k = s["followers"][fid]["first_negative_step"]
         assert f.x[k].min() < 0 and (f.x[:k] >= -1e-10).all()
     assert s["positivity_ok"] == (not neg)
+
+
+def test_builder_rows_and_partial_records(paper):
+    """The clock's builder, filled in blocks, gives the simulator's arrays; a partial record says so."""
+    from poscon.shared.record import TrajectoryBuilder
+
+    design = hand_design(paper, 0.3)
+    traj = simulate(paper, design, steps=30)
+    b = TrajectoryBuilder(paper, 30)
+    for k in range(31):
+        b.set_leader(k, traj.x0[k])
+        if k < 30:
+            b.set_sigma(k, int(traj.sigma[k]))
+    for fid, f in traj.followers.items():
+        steps = np.arange(31)
+        u = np.concatenate([f.u, [np.nan]]).reshape(31, -1)
+        b.set_rows(fid, steps, x=f.x, w=f.w, y=f.y.reshape(31, -1), u=u, eta=f.eta)
+    full = b.build()
+    for key, arr in traj.arrays().items():
+        assert np.array_equal(full.arrays()[key], arr), key
+    part = b.build(upto=12)
+    s = summarize(part, planned_steps=30)
+    assert s["complete"] is False and s["converged"] is False and s["steps"] == 12
+    assert summarize(full, planned_steps=30)["complete"] is True
