@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("poscon.coordinator.check_cmd", "check every hypothesis of the paper on a scenario"),
     "design": ("poscon.coordinator.design_cmd", "compute certified gains (K1, K2, K3) and mu"),
     "simulate": ("poscon.coordinator.simulate_cmd", "in-process reference simulation, writes a run record"),
+    "generate": ("poscon.coordinator.generate_cmd", "write a random scenario that satisfies every hypothesis"),
     "montecarlo": ("poscon.coordinator.montecarlo", "many seeded runs over the initial-condition range"),
     "reproduce": ("poscon.coordinator.reproduce", "reproduce the paper's Sections 4-5 and write REPORT.md"),
     "run": ("poscon.coordinator.launcher", "distributed run: clock, leader and followers as processes"),

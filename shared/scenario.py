@@ -417,7 +417,7 @@ def builtin_names() -> list[str]:
 def load_scenario(spec: str | Path) -> Scenario:
     """Load a scenario from a file path, or a built-in one by name (``paper``, ...)."""
     path = Path(spec)
-    if path.is_file():
+    if path.is_file() or (path.exists() and not path.is_dir()):  # also pipes such as /dev/stdin
         text = path.read_text(encoding="utf-8")
         source = str(path)
     elif isinstance(spec, str) and "/" not in spec and not spec.endswith(".toml") and spec in builtin_names():

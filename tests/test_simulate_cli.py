@@ -101,3 +101,15 @@ def test_reproduce_writes_report_with_verdicts(tmp_path):
         assert verdict in text, verdict
     for f in ("observer_error", "observer_state", "tracking_error", "plant_state"):
         assert (tmp_path / "simulate-output" / "figures" / f"{f}.png").exists()
+
+
+@pytest.mark.parametrize("violate,rc", [(None, 0), ("stabilizable", 1), ("graph", 1)])
+def test_generate_then_check(tmp_path, violate, rc):
+    path = tmp_path / "g.toml"
+    args = ["generate", "7", "--seed", "11", "--sizes", "1,3,5", "-o", str(path)]
+    assert cli(args + (["--violate", violate] if violate else [])) == 0
+    sc = load_scenario(path)
+    assert sc.N == 7
+    if violate is None:  # "stabilizable" swaps in the paper's 2-state follower 3
+        assert {f.n for f in sc.followers} <= {1, 3, 5}
+    assert cli(["check", str(path)]) == rc
