@@ -45,8 +45,7 @@ from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.gains import Design, FollowerGains, read_design
 from poscon.shared.graphs import neighbours, possible_neighbours
 from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import (DROP_REASONS, MAX_WINDOW, End, ObserverState, Ready,
-                                             RecordBlock, Report, Shapes)
+from poscon.shared.protocol.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report, Shapes
 from poscon.shared.scenario import Scenario, initial_states, load_scenario
 from poscon.shared.transport import Bus, SignalStop, open_bus, quiet_gc
 
@@ -229,10 +228,9 @@ class FollowerAgent(AgentBase):
         self.out: laws.StepOut | None = None
         self.published = False
         self.inbox: dict[int, dict[tuple[int, int], np.ndarray]] = {}
-        """step -> {(sender, graph of its key): w}."""
+        """step -> {(sender, graph of its key): w (1, n0)}."""
         self.lead: dict[int, np.ndarray] = {}
         """step -> x0(step), from the leader's blocks."""
-        self.slices = self.shapes.row_slices(fid)
         self.rows = np.empty((MAX_WINDOW, self.shapes.row_width(fid)))
         self.nrec = 0
         self.rec_first = 0
@@ -257,17 +255,17 @@ class FollowerAgent(AgentBase):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1
 
     def _make_on_obs(self, j: int, p: int):
-        shapes, rid = self.shapes, self.run_id
+        shapes, rid, lock, decode = self.shapes, self.run_id, self.lock, codec.decode_observer_w
 
         def on_obs(payload: bytes) -> None:
             try:
-                m = codec.decode_observer_state(payload, shapes, rid, sender=j)
+                s, w = decode(payload, shapes, rid, j)
             except ProtocolError as e:
-                with self.lock:
+                with lock:
                     self._drop(e.reason)
                 return
-            with self.lock:
-                if self._accept(j, p, m.step, m.w):
+            with lock:
+                if self._accept(j, p, s, w):
                     self._pump()
 
         return on_obs
@@ -300,8 +298,10 @@ class FollowerAgent(AgentBase):
         if q is not None and q != p:
             self._drop("not_neighbour")  # sent for a graph that is not the one of step s
             return False
-        box = self.inbox.setdefault(s, {})
-        if (j, p) in box:
+        box = self.inbox.get(s)
+        if box is None:
+            box = self.inbox[s] = {}
+        elif (j, p) in box:
             self._drop("duplicate")
             return False
         box[(j, p)] = w
@@ -325,9 +325,15 @@ class FollowerAgent(AgentBase):
             p = self.sigma[k]
             box = self.inbox.get(k, _EMPTY)
             lead = self.lead.get(k)
-            if (lead is None and self.hears_leader[p]) or not all(key in box for key in self.need[p]):
+            if lead is None and self.hears_leader[p]:
                 break
-            self._advance(k, p, self.nbrs[p], box, lead)
+            for key in self.need[p]:
+                if key not in box:
+                    break
+            else:
+                self._advance(k, p, self.nbrs[p], box, lead)
+                continue
+            break  # a neighbour's w(k) is still missing
         if self.nrec and (self.nrec >= self.flush_every or self.k > self.upto or self.k >= self.T):
             self._flush()
 
@@ -336,8 +342,7 @@ class FollowerAgent(AgentBase):
         if k < self.T and self.sent < k:
             pub = self.obs_pub.get(self.sigma[k])
             if pub is not None:
-                pub.put(codec.encode(ObserverState(run_id=self.run_id, sender=self.agent_id, step=k,
-                                                   w=self.w[0])))
+                pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, self.w[0]))
             self.sent = k
 
     def _emit(self, k: int) -> None:
@@ -346,15 +351,11 @@ class FollowerAgent(AgentBase):
         out = self.out = laws.follower_emit(self.fb, self.of, self.x, self.eta, self.w)
         if self.nrec == 0:
             self.rec_first = k
-        r = self.rows[self.nrec]
-        sw, sx, se, sy, su = self.slices
-        r[sw] = self.w[0]
-        r[sx] = self.x[0]
-        if se is not None:
-            r[se] = self.eta[0]
-        r[sy] = out.y[0]
-        r[su] = out.u[0]
-        self.nrec += 1
+        n = self.nrec
+        # the row [w | x | eta (output feedback) | y | u] (Shapes.row_slices), in one copy
+        np.concatenate((self.w, self.x, self.eta, out.y, out.u) if self.of else (self.w, self.x, out.y, out.u),
+                       axis=1, out=self.rows[n:n + 1])
+        self.nrec = n + 1
         if self.nrec == MAX_WINDOW:
             self._flush()
         self.published = True
@@ -370,8 +371,8 @@ class FollowerAgent(AgentBase):
         self.inbox.pop(k, None)
         self.lead.pop(k, None)
         if nb:
-            w_nbrs = np.array([[lead if j == keys.LEADER_ID else box[(j, p)] for j in nb]])
-            wv = laws.consensus_term(self.w, w_nbrs)
+            # one (1, n0) row per neighbour, in summation order: the simulator's sum, bit for bit
+            wv = laws.consensus_term(self.w, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
         else:
             wv = np.zeros_like(self.w)
         w_prev = self.w

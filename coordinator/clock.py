@@ -206,10 +206,11 @@ class Clock:
                     self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
                 return
             with self.lock:
-                for s, r in zip(m.steps, m.rows):
-                    if self._take(fid, s):
-                        b.set_follower(s, fid, x=r[sx], w=r[sw], y=r[sy], eta=None if se is None else r[se])
-                        b.set_input(s, fid, r[su])
+                keep = [i for i, s in enumerate(m.steps) if self._take(fid, s)]
+                if keep:
+                    rows = m.rows if len(keep) == len(m.rows) else m.rows[keep]
+                    b.set_rows(fid, m.first + np.asarray(keep, dtype=np.int64), x=rows[:, sx], w=rows[:, sw],
+                               y=rows[:, sy], u=rows[:, su], eta=None if se is None else rows[:, se])
                 s = self.last_complete + 1
                 if s <= self.T and self.count[s] == self.full:
                     self._completed()
@@ -332,11 +333,15 @@ class Clock:
             end = End(run_id=self.run_id, ok=err is None, step=self.last_complete,
                       agent=None if err is None else err.agent,
                       message="done" if err is None else str(err))
+            # Every agent present at End reports before it leaves; its token's DELETE (a
+            # declaration, sent at a higher priority than data) can overtake that report, so
+            # an agent that leaves after End is still waited for (bounded below).
+            expected = set(self.present)
         self.end_pub.put(codec.encode(end))
         limit = time.monotonic() + min(self.deadline, 2.0)
         while time.monotonic() < limit:
             with self.lock:
-                waiting = [a for a in self.present if a not in self.reports]
+                waiting = [a for a in expected if a not in self.reports]
             if not waiting:
                 break
             self.wake.wait(max(0.0, limit - time.monotonic()))
@@ -368,16 +373,21 @@ class Clock:
             extra["error"] = {"message": str(self.error), "agent": self.error.agent, "step": self.error.step}
         return extra
 
-    def write(self, out: Path, design: Design, opts: RuntimeOptions) -> None:
+    def write(self, out: Path, design: Design, opts: RuntimeOptions, rerun: dict[str, Any] | None = None) -> None:
+        """The run record up to the last complete step; ``rerun``: the sink's ``stats()`` for
+        summary.json (after ``close()``)."""
         import json
         extra = self.summary_extra(opts)
+        if rerun is not None:
+            extra["rerun"] = rerun
         K = self.last_complete
         if K >= 0:
             traj = self.builder.build(upto=K)
-            write_run_dir(out, self.sc, design, traj, extra_summary=extra, seed=self.seed)
+            write_run_dir(out, self.sc, design, traj, extra_summary=extra, seed=self.seed, planned_steps=self.T)
         else:
             out.mkdir(parents=True, exist_ok=True)
-            (out / "summary.json").write_text(json.dumps({"scenario": self.sc.name, "steps": 0, **extra},
+            (out / "summary.json").write_text(json.dumps({"scenario": self.sc.name, "steps": 0,
+                                                          "planned_steps": self.T, "complete": False, **extra},
                                                          indent=2) + "\n", encoding="utf-8")
 
 
@@ -425,7 +435,10 @@ def clock_parser(prog: str = "poscon clock") -> argparse.ArgumentParser:
 
 
 def open_sink(args: argparse.Namespace, out: Path, sc: Scenario, design: Design, metadata: dict) -> Any:
-    """A RerunSink unless ``--rerun off`` (rerun itself is imported by the sink's threads only)."""
+    """A RerunSink unless ``--rerun off`` (rerun itself is imported by the sink's threads only).
+
+    The sink's metadata gets ``"checks"``: the scenario checks of ``sc`` with ``design``
+    (``run_checks``, ~0.1 s, computed only when a Rerun output is active)."""
     try:
         from poscon.coordinator.rerun_sink import RerunSink, options_from_args
     except ImportError:
@@ -433,7 +446,8 @@ def open_sink(args: argparse.Namespace, out: Path, sc: Scenario, design: Design,
     opts = options_from_args(args, out)
     if not opts.enabled:
         return None
-    return RerunSink(opts, sc, design, metadata)
+    from poscon.shared.checks import run_checks  # coordinator side only, and only for the viewer
+    return RerunSink(opts, sc, design, {**metadata, "checks": run_checks(sc, design).to_json()})
 
 
 def default_out(sc: Scenario, run_id: str) -> Path:
@@ -456,12 +470,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         design = resolve_design(sc)
     out = args.out if args.out is not None else default_out(sc, opts.run_id)
     sink = open_sink(args, out, sc, design, {"scenario": sc.name, "N": sc.N, "mu": design.mu,
-                                              "controller": sc.controller, "run_id": opts.run_id})
+                                              "controller": sc.controller, "run_id": opts.run_id, "steps": T})
     stop = threading.Event()
     try:
         with SignalStop(stop) as sig:
             with open_bus(opts) as bus:
                 print(f"listening {' '.join(opts.listen) or '-'}", flush=True)
+                if sink is not None:
+                    # the agents start now: Rerun's start-up (import, connect) overlaps theirs, not step 0
+                    sink.ready(2.0)
                 clock = Clock(sc, bus, opts.run_id, T, args.seed, deadline=opts.deadline, window=args.window,
                               rate=args.rate, startup_timeout=args.startup_timeout, sink=sink,
                               progress=args.progress)
@@ -470,7 +487,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 quiet_gc()
                 clock.run(stop)
             # the session is closed: agents see the clock leave only after End and their reports
-            clock.write(out, design, opts)
+            rerun_stats = None
+            if sink is not None:
+                sink.close()  # never raises; its counters go into summary.json
+                rerun_stats = sink.stats()
+            clock.write(out, design, opts, rerun=rerun_stats)
     finally:
         if sink is not None:
             try:

@@ -285,18 +285,12 @@ def run_parser() -> argparse.ArgumentParser:
 
 
 def _rerun_argv(args: argparse.Namespace) -> tuple[str, ...]:
-    out: list[str] = []
-    for item in getattr(args, "rerun", None) or []:
-        mode, url = item if isinstance(item, tuple) else (item, None)
-        out += ["--rerun", mode] + ([url] if url else [])
-    if getattr(args, "rerun_url", None):
-        out += ["--rerun-url", args.rerun_url]
-    for flag, attr, default in (("--rerun-web-port", "rerun_web_port", 9090),
-                                ("--rerun-grpc-port", "rerun_grpc_port", 9876)):
-        v = getattr(args, attr, default)
-        if v != default:
-            out += [flag, str(v)]
-    return tuple(out)
+    """The --rerun flags to pass on to the clock (``rerun_sink.rerun_argv``, the inverse of its parser)."""
+    try:
+        from poscon.coordinator.rerun_sink import rerun_argv
+    except ImportError:  # the stand-in parser above: plain mode words
+        return tuple(w for mode in getattr(args, "rerun", None) or [] for w in ("--rerun", mode))
+    return tuple(rerun_argv(args))
 
 
 def plan_from_args(args: argparse.Namespace) -> RunPlan:

@@ -13,6 +13,7 @@ and hands them to ``on_error`` so the owner can fail loudly.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import queue
@@ -123,6 +124,7 @@ class ZenohBus:
         self.on_error: Callable[[BaseException], None] | None = None
         self.callback_errors = 0
         self._closed = False
+        self._pinned: set[int] = set()
 
     def _guard(self, fn: Callable, *args) -> None:
         try:
@@ -135,15 +137,34 @@ class ZenohBus:
                 except BaseException:  # noqa: BLE001
                     pass
 
-    @staticmethod
-    def _direct(cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
+    def _direct(self, cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
         """Run ``cb`` on the zenoh thread that received the sample (``indirect=False``).
 
         zenoh-python's default hands every sample to a Python thread of its own per subscriber:
         one more thread wake-up per message, which is most of a step's cost on a busy machine
         (measured: deploy/RUNTIME.md). Our callbacks are short and never block.
         """
-        return zenoh.handlers.Callback(cb, indirect=False)
+        pin = self._pin_thread_state
+
+        def pinned(sample: "zenoh.Sample") -> None:
+            pin()
+            cb(sample)
+
+        return zenoh.handlers.Callback(pinned, indirect=False)
+
+    def _pin_thread_state(self) -> None:
+        """Keep the Python thread state of the zenoh thread we are called on, for good.
+
+        A zenoh (Rust) thread has no Python thread state of its own: for every sample, pyo3's
+        ``PyGILState_Ensure`` creates one (and mmaps a frame stack for it) and ``PyGILState_Release``
+        destroys it (munmap, TLB shoot-down). One extra ``PyGILState_Ensure`` per thread, never
+        released, keeps the counter above zero, so that state lives on and the GIL is still
+        released after every callback (CPython's documented nesting). Measured: -40 % system
+        time per follower step, +14 % steps/s at N = 5 (deploy/RUNTIME.md)."""
+        t = threading.get_ident()
+        if t not in self._pinned:
+            self._pinned.add(t)
+            ctypes.pythonapi.PyGILState_Ensure()
 
     def publisher(self, key: str) -> Pub:
         p = self._s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)

@@ -139,3 +139,36 @@ def test_random_bytes_only_ever_raise_protocol_error(data):
 def test_any_finite_observer_state_round_trips(w, step):
     m = codec.decode_observer_state(obs(step=step, w=w), SH, RID, 2)
     assert m.step == step and m.w.tobytes() == np.array(w).tobytes()
+
+
+# -- the follower's hot path: the same bytes and the same verdicts as the general functions ----
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=3, max_size=3),
+       st.integers(0, 10**9))
+def test_encode_observer_state_is_encode_of_the_record(w, step):
+    a = np.array(w)
+    assert codec.encode_observer_state(RID, 2, step, a) == obs(step=step, w=w)
+    s, row = codec.decode_observer_w(obs(step=step, w=w), SH, RID, 2)
+    assert s == step and row.shape == (1, 3) and row.tobytes() == a.tobytes()
+
+
+@pytest.mark.parametrize("buf", [
+    obs(run="other"), obs(sender=1), obs(w=(1.0, math.nan, 0.0)), obs(w=(math.inf, 0.0, 0.0)), obs()[:-3],
+    b"\xc1\xff\x00", b"\x00" * (codec.MAX_PAYLOAD + 1),
+    msgpack.packb([VERSION + 1, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes()]),
+    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, True, np.ones(3).tobytes()], use_bin_type=True),
+    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(4).tobytes()], use_bin_type=True),
+    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes(), 0], use_bin_type=True),
+])
+def test_decode_observer_w_rejects_what_decode_observer_state_rejects(buf):
+    assert reason(codec.decode_observer_w, buf, SH, RID, 2) == reason(codec.decode_observer_state, buf, SH, RID, 2)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_in_long_blocks_is_rejected(bad):
+    rows = np.ones((40, SH.row_width(1)))  # above the small-vector check: numpy's
+    rows[39, -1] = bad
+    buf = codec.encode(RecordBlock(run_id=RID, sender=1, first=0, rows=rows))
+    assert reason(codec.decode_record_block, buf, SH, RID, 1) == "non_finite"

@@ -15,6 +15,8 @@ Every failure is a ``ProtocolError`` whose ``reason`` is one of ``messages.DROP_
 
 from __future__ import annotations
 
+from math import isfinite as _isfinite
+
 import msgpack
 import numpy as np
 
@@ -40,6 +42,15 @@ def _vec(a: np.ndarray | None) -> bytes | None:
     if a is None:
         return None
     return np.ascontiguousarray(a, dtype=_F8).tobytes()
+
+
+def encode_observer_state(run_id: str, sender: int, step: int, w: np.ndarray) -> bytes:
+    """``encode(ObserverState(run_id, sender, step, w))``, the same bytes, without building the
+    record: the one message a follower sends every step. ``w`` (n0,) float64."""
+    try:
+        return msgpack.packb([VERSION, Tag.OBSERVER_STATE, run_id, sender, step, _vec(w)], use_bin_type=True)
+    except (OverflowError, TypeError, ValueError) as e:
+        raise ProtocolError("malformed", f"cannot encode ObserverState: {e}") from None
 
 
 def encode(msg: object) -> bytes:
@@ -120,8 +131,42 @@ def _sender(v: object, sender: int | None, lo: int = 1) -> int:
     return fid
 
 
+_SMALL_PAYLOAD = 256
+"""Observer states up to this size take the hot path of ``decode_observer_w`` (one is ~45 bytes)."""
+
+_SMALL = 32
+"""Up to this many entries, the finiteness check runs in Python: 4x faster than numpy on 3-vectors."""
+
+
 def _all_finite(a: np.ndarray) -> bool:
+    if a.size <= _SMALL:
+        return all(map(_isfinite, a.tolist()))
     return bool(np.isfinite(a).all())
+
+
+def decode_observer_w(buf: bytes, shapes: Shapes, run_id: str, sender: int) -> tuple[int, np.ndarray]:
+    """(step, w) of an ObserverState, w as a read-only (1, n0) row: the follower's hot path.
+
+    The same checks as ``decode_observer_state`` (one pass for a well-formed payload; anything
+    else raises the same ``ProtocolError``), without building the record.
+    """
+    if len(buf) <= _SMALL_PAYLOAD:
+        try:
+            # msgpack's default limits derive from len(buf); whatever ours would reject in so few
+            # bytes (a long map, an ext) fails the exact type checks below and goes the general way.
+            b = msgpack.unpackb(buf)
+        except Exception:  # noqa: BLE001 -- the general path names the reason
+            b = None
+        if (type(b) is list and len(b) == 6 and b[0] == VERSION and type(b[0]) is int
+                and b[1] == Tag.OBSERVER_STATE and type(b[1]) is int and b[2] == run_id
+                and type(b[2]) is str and b[3] == sender and type(b[3]) is int and b[3] in shapes.followers
+                and type(b[4]) is int and 0 <= b[4] <= MAX_STEPS
+                and type(b[5]) is bytes and len(b[5]) == 8 * shapes.n0):
+            w = np.frombuffer(b[5], dtype=_F8)
+            if _all_finite(w):
+                return b[4], w.reshape(1, shapes.n0)
+    m = decode_observer_state(buf, shapes, run_id, sender)
+    return m.step, m.w.reshape(1, shapes.n0)
 
 
 def decode_observer_state(buf: bytes, shapes: Shapes, run_id: str | None = None,
