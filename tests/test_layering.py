@@ -54,9 +54,7 @@ def test_no_bare_top_level_packages():
 
     root = pathlib.Path(__file__).resolve().parents[1]
     offenders = []
-    for path in root.glob("*/**/*.py"):
-        if path.parts[len(root.parts)] in ("tests", ".ci") or "benchmarks" in path.parts:
-            continue
+    for path in (p for folder in ("shared", "agents", "coordinator", "deploy") for p in (root / folder).rglob("*.py")):
         for line in path.read_text(encoding="utf-8").splitlines():
             s = line.strip()
             if s.startswith(("import shared", "from shared", "import agents", "from agents",

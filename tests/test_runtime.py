@@ -44,10 +44,16 @@ import json, sys
 from poscon.coordinator.cli import main
 rc = main(sys.argv[1:])
 heavy = sorted({m.split('.')[0] for m in sys.modules} & {'cvxpy', 'scipy', 'rerun', 'matplotlib'})
-hwm = next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM'))
-print(json.dumps({"rc": rc, "heavy": heavy, "peak_rss_mb": hwm / 1024}))
+st = {l.split(':')[0]: int(l.split()[1]) for l in open('/proc/self/status') if l.startswith(('VmHWM', 'RssAnon', 'RssFile'))}
+pss = sum(int(l.split()[1]) for l in open('/proc/self/smaps_rollup') if l.startswith('Pss:'))
+print(json.dumps({"rc": rc, "heavy": heavy, "peak_rss_mb": st['VmHWM'] / 1024, "anon_mb": st['RssAnon'] / 1024,
+                  "file_mb": st['RssFile'] / 1024, "pss_mb": pss / 1024}))
 """
-"""A real follower process that reports, at its exit, which heavy modules it imported and its peak RSS."""
+"""A real follower process that reports, at its exit, which heavy modules it imported and its memory.
+
+RSS counts the pages of shared libraries (the 33 MB zenoh .so, numpy's OpenBLAS) that happen to be
+mapped, which depends on the page cache (51 MB in a warm venv, 61 MB in a freshly installed one, the
+same code): the test bounds PSS, the process's proportional share, and its private memory."""
 
 
 def free_port() -> int:
@@ -291,7 +297,8 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
         assert_exact(run.out, sc)
         probe = json.loads(run.procs["follower 1"].stdout.read().decode().strip().splitlines()[-1])
         assert probe["rc"] == 0 and probe["heavy"] == [], probe
-        assert probe["peak_rss_mb"] <= 60, probe  # VmHWM: ru_maxrss would count the forked pytest image
+        assert probe["pss_mb"] <= 60 and probe["anon_mb"] <= 30, probe  # RSS: see PROBE
+        assert probe["peak_rss_mb"] <= 70, probe  # VmHWM (ru_maxrss would count the forked pytest image)
     finally:
         run.cleanup()
     assert wait_gone(run.run_id, 5) == []

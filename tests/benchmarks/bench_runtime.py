@@ -49,7 +49,9 @@ def scenario_for(n: int, tmp: Path) -> str:
     return str(path)
 
 
-def follower_rss(run_id: str) -> list[float]:
+def follower_rss(run_id: str) -> list[tuple[float, float]]:
+    """(VmRSS, Pss) in MB of every follower of the run. RSS counts whatever pages of the shared
+    libraries happen to be mapped (it varies with the page cache); PSS is the process's share."""
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -58,9 +60,9 @@ def follower_rss(run_id: str) -> list[float]:
             cmd = (d / "cmdline").read_bytes().split(b"\0")
             if run_id.encode() not in cmd or b"follower" not in cmd:
                 continue
-            for line in (d / "status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    out.append(int(line.split()[1]) / 1024)
+            rss = next(int(x.split()[1]) for x in (d / "status").read_text().splitlines() if x.startswith("VmRSS:"))
+            pss = sum(int(x.split()[1]) for x in (d / "smaps_rollup").read_text().splitlines() if x.startswith("Pss:"))
+            out.append((rss / 1024, pss / 1024))
         except OSError:
             continue
     return out
@@ -76,9 +78,11 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path)
     load = os.getloadavg()[0]
     t0 = time.time()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    rss = 0.0
+    rss = pss = 0.0
     while p.poll() is None:
-        rss = max([rss, *follower_rss(run_id)])
+        seen = follower_rss(run_id)
+        rss = max([rss, *(r for r, _ in seen)])
+        pss = max([pss, *(q for _, q in seen)])
         try:
             p.wait(timeout=0.05)
         except subprocess.TimeoutExpired:
@@ -91,7 +95,7 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path)
     rt = s["runtime"]
     return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
             "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
-            "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "load": load, "window": rt.get("window"),
+            "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss, "load": load, "window": rt.get("window"),
             "mode": rt.get("mode"),
             "error": (s.get("error") or {}).get("message")}
 
@@ -140,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"[{', '.join(f'{v:.0f}' for v in rate)}]"
                       + (f" (target {target})" if target else "")
                       + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
-                      + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60)"
+                      + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
                       + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
         if a.helics:
             print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
