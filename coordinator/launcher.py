@@ -330,14 +330,15 @@ def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
         lines.append(f"  speed     {rt['steps_per_s']:.0f} steps/s (window {rt.get('window')}, {rt.get('mode')} mode)")
     if step0:
         lines.append(f"  startup   {step0 - t0:.2f} s from launch to step 0")
-    for key in ("positivity_ok", "converged", "max_final_abs_error"):
-        if key in s:
-            lines.append(f"  {key:<9} {s[key]}")
     d = (s.get("dropped") or {}).get("total") or {}
     lines.append("  dropped   " + (", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"))
     if "error" in s:
         lines.append(f"  error     {s['error']['message']}")
-    lines.append(f"  record    {plan.out}")
+    if "followers" in s:  # the same table as `poscon simulate`
+        from poscon.shared.record import format_summary
+
+        lines += ["", format_summary(s)]
+    lines.append(f"\nrun record: {plan.out}")
     print("\n".join(lines))
 
 
