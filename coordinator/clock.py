@@ -135,13 +135,17 @@ class Clock:
                     self._abort(f"{agent_name(who)} left the run {when} (liveliness token deleted: "
                                 "the process ended or is unreachable)", agent_name(who))
 
+    def _count_drop(self, e: ProtocolError) -> None:
+        """A message that does not belong: counted by reason, never raised (callbacks swallow errors)."""
+        with self.lock:
+            self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
+
     def _on_ready(self, key: str, payload: bytes) -> None:
         try:
             a = keys.parse_agent_key(self.run_id, "ready", key)
             codec.decode_ready(payload, self.run_id, sender=a)
         except ProtocolError as e:
-            with self.lock:
-                self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
+            self._count_drop(e)
             return
         with self.lock:
             if a in self.col:
@@ -202,8 +206,7 @@ class Clock:
             try:
                 m = codec.decode_record_block(payload, shapes, rid, sender=fid)
             except ProtocolError as e:
-                with self.lock:
-                    self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
+                self._count_drop(e)
                 return
             with self.lock:
                 keep = [i for i, s in enumerate(m.steps) if self._take(fid, s)]
@@ -221,8 +224,7 @@ class Clock:
         try:
             blk = codec.decode_leader_block(payload, self.shapes, self.run_id)
         except ProtocolError as e:
-            with self.lock:
-                self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
+            self._count_drop(e)
             return
         with self.lock:
             for s, row in zip(blk.steps, blk.x0):
@@ -256,8 +258,7 @@ class Clock:
             a = keys.parse_agent_key(self.run_id, "report", key)
             r = codec.decode_report(payload, self.run_id, sender=a)
         except ProtocolError as e:
-            with self.lock:
-                self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
+            self._count_drop(e)
             return
         with self.lock:
             if a in self.col:

@@ -38,6 +38,13 @@ def _mark_negative(ax, k: np.ndarray, values: np.ndarray) -> int:
     return int(kk.size)
 
 
+def _components(ax, k: np.ndarray, values: np.ndarray, name: str) -> int:
+    """One line per component of a (T+1, n) signal, negative entries marked; returns how many."""
+    for r in range(values.shape[1]):
+        ax.plot(k, values[:, r], label=f"{name},{r + 1}")
+    return _mark_negative(ax, k, values)
+
+
 def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None) -> list[Path]:
     """Write the figures into ``out_dir`` (created); returns the paths. ``focus``: the follower
     whose w and x are plotted (default 2 as in the paper, else the first)."""
@@ -65,10 +72,7 @@ def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus:
     save(fig, "observer_error.png")
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    w = traj.followers[fid].w
-    for r in range(w.shape[1]):
-        ax.plot(k, w[:, r], label=f"w_{fid},{r + 1}")
-    _mark_negative(ax, k, w)
+    _components(ax, k, traj.followers[fid].w, f"w_{fid}")
     ax.set(xlabel="step k", ylabel=f"w_{fid}(k)", title=f"{title} observer state of follower {fid} (Fig. 2b)")
     ax.legend(fontsize=8)
     save(fig, "observer_state.png")
@@ -82,10 +86,7 @@ def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus:
     save(fig, "tracking_error.png")
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    x = traj.followers[fid].x
-    for r in range(x.shape[1]):
-        ax.plot(k, x[:, r], label=f"x_{fid},{r + 1}")
-    nneg = _mark_negative(ax, k, x)
+    nneg = _components(ax, k, traj.followers[fid].x, f"x_{fid}")
     ax.set(xlabel="step k", ylabel=f"x_{fid}(k)",
            title=f"{title} state of follower {fid} (Fig. 4)" + (f": {nneg} negative entries" if nneg else ""))
     ax.legend(fontsize=8)
