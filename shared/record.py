@@ -9,7 +9,7 @@ run`` adds ``run.rrd``. ``trajectory.npz`` keys (T = steps; step 0 holds the ini
 
 Scalar signals (q = 1 outputs, m = 1 inputs) are 1-D; with q > 1 or m > 1 they gain a last axis.
 ``eta_i`` is present under output feedback only. Size: 8 bytes x (T+1) x (n0 + q + sum_i (2 n_i +
-n0 + 2q + m)) -- the paper example at T = 10^4 is 3.7 MB; large runs use ``simulator.run_stats``.
+n0 + 2q + m) + 2) -- the paper example at T = 10^4 is 4.65 MB; large runs use ``simulator.run_stats``.
 """
 
 from __future__ import annotations
