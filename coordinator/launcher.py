@@ -227,24 +227,22 @@ class Launch:
 
     def stop_all(self, grace: float | None = None) -> None:
         """Wait for the children (bounded), then SIGTERM the group, then SIGKILL it. Reaps all."""
-        grace = self.plan.deadline + 2.0 if grace is None else grace
-        end = time.monotonic() + grace
+        self._wait_all(self.plan.deadline + 2.0 if grace is None else grace)
+        for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
+            if all(p.poll() is not None for p in self.procs.values()):
+                break
+            self._killpg(sig)
+            self._wait_all(wait)
+        self._killpg(signal.SIGKILL)  # anything that slipped out of our Popen objects but not the group
+
+    def _wait_all(self, seconds: float) -> None:
+        """Reap every child that exits within ``seconds`` in all (one deadline, not one each)."""
+        end = time.monotonic() + seconds
         for p in self.procs.values():
             try:
                 p.wait(timeout=max(0.0, end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
-        for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
-            if all(p.poll() is not None for p in self.procs.values()):
-                break
-            self._killpg(sig)
-            end = time.monotonic() + wait
-            for p in self.procs.values():
-                try:
-                    p.wait(timeout=max(0.0, end - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-        self._killpg(signal.SIGKILL)  # anything that slipped out of our Popen objects but not the group
 
     def _killpg(self, sig: int) -> None:
         if self.pgid is None:

@@ -176,6 +176,20 @@ def verify_gains(f: Follower, g: FollowerGains, A0: np.ndarray, C0: np.ndarray, 
     return bad
 
 
+def _choose_gain(f: Follower, given: np.ndarray | None, kind: str, method: str, strict: bool, required: bool,
+                 cache: "ModelCache", shape: tuple[int, int]) -> tuple[np.ndarray, str]:
+    """(gain, source) for K1 or K3: the given one, else designed; when no admissible gain exists,
+    DesignError if ``strict`` and the gain is ``required``, else the best effort (zeros if none)."""
+    if given is not None:
+        return np.asarray(given, float), "given"
+    g = cache.gain(f, kind, method)
+    if g.ok:
+        return g.K, "designed"
+    if strict and required:
+        raise DesignError(f.id, g.condition, g.value)
+    return (g.K if g.K is not None else np.zeros(shape)), ("best-effort" if required else "designed")
+
+
 def _follower_gains(sc: Scenario, f: Follower, method: str, keep_given: bool, strict: bool,
                     cache: ModelCache) -> FollowerGains:
     observer = sc.controller == "output"
@@ -183,33 +197,10 @@ def _follower_gains(sc: Scenario, f: Follower, method: str, keep_given: bool, st
     if strict and not reg.holds:
         raise DesignError(f.id, "Assumption 3: regulator equations have no nonnegative solution",
                           reg.residual if not reg.solvable else float(min(reg.X.min(), reg.U.min())), reg.detail)
-    sources = []
-    if keep_given and f.K1 is not None:
-        K1 = np.asarray(f.K1, float)
-        sources.append("given")
-    else:
-        g1 = cache.gain(f, "K1", method)
-        if not g1.ok:
-            if strict:
-                raise DesignError(f.id, g1.condition, g1.value)
-            K1 = g1.K if g1.K is not None else np.zeros((f.m, f.n))
-            sources.append("best-effort")
-        else:
-            K1 = g1.K
-            sources.append("designed")
-    if keep_given and f.K3 is not None:
-        K3 = np.asarray(f.K3, float)
-        sources.append("given")
-    else:
-        g3 = cache.gain(f, "K3", method)
-        if not g3.ok:
-            if strict and observer:
-                raise DesignError(f.id, g3.condition, g3.value)
-            K3 = g3.K if g3.K is not None else np.zeros((f.n, f.q))
-            sources.append("best-effort" if observer else "designed")
-        else:
-            K3 = g3.K
-            sources.append("designed")
+    K1, s1 = _choose_gain(f, f.K1 if keep_given else None, "K1", method, strict, True, cache, (f.m, f.n))
+    # K3 is unused under state feedback: no error, and its best effort is not reported
+    K3, s3 = _choose_gain(f, f.K3 if keep_given else None, "K3", method, strict, observer, cache, (f.n, f.q))
+    sources = [s1, s3]
     if sources[0] == sources[1]:
         source = sources[0]
     elif "best-effort" in sources:

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
+from . import cvx
 from .errors import SolverError
 from .tolerances import LMI_MARGIN, LMI_MAX_ITER, LMI_QMAX, LP_FEAS_TOL, is_nonneg, spectral_radius
 
@@ -75,7 +76,6 @@ def lmi_t(A: np.ndarray, b: np.ndarray, q: np.ndarray) -> float:
 def algorithm1_gain(A: np.ndarray, B: np.ndarray) -> LmiGain:
     """Algorithm 1 step (a) read as (a') + (b); see the module docstring. A (n, n), B (n, 1)."""
     import cvxpy as cp
-    from cvxpy.settings import SOLUTION_PRESENT
 
     A = np.asarray(A, float)
     B = np.asarray(B, float)
@@ -132,11 +132,7 @@ def algorithm1_gain(A: np.ndarray, B: np.ndarray) -> LmiGain:
             rhs = float(np.sum(2.0 * pos / q)) - (pos / q ** 2) @ qv
             cons.append(lhs <= rhs)
         prob = cp.Problem(cp.Minimize(tv), cons)
-        try:
-            prob.solve(solver=cp.CLARABEL)
-        except cp.SolverError as e:
-            raise SolverError(f"Algorithm 1 iteration {it}: {e}") from None
-        if prob.status not in SOLUTION_PRESENT:
+        if not cvx.solve(prob, f"Algorithm 1 iteration {it}"):
             return LmiGain(False, None, None, np.nan, t, it, f"iteration {it}: solver status {prob.status}")
         qn = np.clip(np.asarray(qv.value, float), qlo, 1.0)
         tn = lmi_t(A, b, qn)

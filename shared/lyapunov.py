@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SolverError
+from . import cvx
 from .scenario import Scenario
 from .stepsize import MuBounds, contraction_factor, h_sparse
 from .tolerances import LMI_QMAX, LYAP_TOL
@@ -53,18 +53,13 @@ def assumption1(A0: np.ndarray) -> Assumption1Result:
     if v <= LYAP_TOL:
         return Assumption1Result(holds=True, P0=one, value=v, method="identity")
     import cvxpy as cp
-    from cvxpy.settings import SOLUTION_PRESENT
 
     p = cp.Variable(n0)
     t = cp.Variable()
     W = A0.T @ cp.diag(p) @ A0 - cp.diag(p)
     cons = [(W + W.T) / 2 << t * np.eye(n0), p >= 1, p <= LMI_QMAX]
     prob = cp.Problem(cp.Minimize(t), cons)
-    try:
-        prob.solve(solver=cp.CLARABEL)
-    except cp.SolverError as e:
-        raise SolverError(f"Assumption 1 SDP: {e}") from None
-    if prob.status not in SOLUTION_PRESENT:
+    if not cvx.solve(prob, "Assumption 1 SDP"):
         return Assumption1Result(holds=False, P0=None, value=v, method="sdp")
     pv = np.maximum(np.asarray(p.value, float), 1e-12)
     pv = pv / pv.min()
