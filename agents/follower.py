@@ -78,6 +78,8 @@ class AgentBase:
         self.upto = -1
         self.window = MAX_WINDOW
         self.sigma: dict[int, int] = {}
+        """step -> graph, for the open steps and the last MAX_WINDOW ones (``_forget_sigma``)."""
+        self.sigma_floor = 0
         self.started_at: float | None = None
         self.last_heard = time.monotonic()
         self.end: End | None = None
@@ -132,11 +134,20 @@ class AgentBase:
             if self.started_at is None:
                 self.started_at = self.last_heard
             self.window = g.window
+            floor = self.sigma_floor
             for j, p in enumerate(g.sigma):
-                self.sigma.setdefault(g.first + j, p)
+                if g.first + j >= floor:
+                    self.sigma.setdefault(g.first + j, p)
             if g.upto > self.upto:
                 self.upto = min(g.upto, self.T)
             self._on_grant_locked()
+
+    def _forget_sigma(self, before: int) -> None:
+        """Forget sigma(s) for s < before, also when a later grant repeats it: memory stays O(W)
+        whatever T (a dict entry per step grew a follower by ~50 bytes per step)."""
+        for s in range(self.sigma_floor, before):
+            self.sigma.pop(s, None)
+        self.sigma_floor = max(self.sigma_floor, before)
 
     def _on_end(self, payload: bytes) -> None:
         try:
@@ -289,7 +300,8 @@ class FollowerAgent(AgentBase):
     def _accept(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
         """File w_j(s), sent for graph p, if it can be used; else count the drop. Holds the lock."""
         if s < self.k:
-            self._drop("not_neighbour" if self.sigma.get(s) != p else "duplicate")
+            q = self.sigma.get(s)  # None: too old to tell
+            self._drop("wrong_step" if q is None else "not_neighbour" if q != p else "duplicate")
             return False
         if s >= self.T or s > self.k + self.window:
             self._drop("wrong_step")
@@ -370,6 +382,7 @@ class FollowerAgent(AgentBase):
                 self._drop("not_neighbour")  # arrived before sigma(k) was known
         self.inbox.pop(k, None)
         self.lead.pop(k, None)
+        self._forget_sigma(k + 1 - MAX_WINDOW)
         if nb:
             # one (1, n0) row per neighbour, in summation order: the simulator's sum, bit for bit
             wv = laws.consensus_term(self.w, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])

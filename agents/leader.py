@@ -45,6 +45,7 @@ class LeaderAgent(AgentBase):
         self.pub = self.bus.publisher(keys.leader(self.run_id))
 
     def _on_grant_locked(self) -> None:
+        self._forget_sigma(self.upto + 1)  # the leader needs no sigma
         while self.next <= self.upto:
             S = min(self.upto - self.next + 1, MAX_WINDOW)
             xs = np.empty((S, self.A0.shape[0]))

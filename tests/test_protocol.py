@@ -19,7 +19,7 @@ from poscon.coordinator.clock import Clock
 from poscon.shared.errors import ProtocolError
 from poscon.shared.generate import generate_scenario
 from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import Grant, ObserverState
+from poscon.shared.protocol.messages import MAX_WINDOW, Grant, ObserverState
 from poscon.shared.scenario import load_scenario
 from poscon.shared.simulator import simulate
 from poscon.shared.transport import MemoryBus, MemoryNetwork
@@ -128,6 +128,20 @@ def test_windows_change_nothing_in_the_values(window):
     run.run()
     assert run.clock.error is None
     run.assert_exact()
+
+
+def test_agent_state_stays_bounded_over_a_long_run():
+    """Per-step bookkeeping (sigma, inbox, leader states) must not grow with T: a follower that
+    kept sigma(k) of every past step grew by ~50 bytes per step (seen at 2e6 steps)."""
+    sc = load_scenario("paper")
+    T = 3 * MAX_WINDOW + 17
+    run = MemoryRun(sc, hand_design(sc, 0.3), T=T, window=64)
+    run.run()
+    assert run.clock.error is None and run.clock.last_complete == T
+    for a in run.agents:
+        assert len(a.sigma) <= MAX_WINDOW, (a.name, len(a.sigma))
+        if isinstance(a, FollowerAgent):
+            assert len(a.inbox) <= 1 and len(a.lead) <= 1, a.name
 
 
 def test_forged_messages_are_counted_and_never_used():
