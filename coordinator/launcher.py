@@ -27,8 +27,10 @@ import secrets
 import selectors
 import signal
 import socket
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +46,10 @@ LISTEN_TIMEOUT = 30.0
 """Seconds the clock may take to open its session and listen."""
 PORT_ATTEMPTS = 5
 AUTO_PEER_MAX = 20
+UNIX_AVAILABLE = hasattr(socket, "AF_UNIX") and sys.platform.startswith("linux")
+DEFAULT_TRANSPORT = "unix" if UNIX_AVAILABLE else "tcp"
+"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, but a message
+costs about half the kernel time of loopback TCP (measured: deploy/RUNTIME.md)."""
 """``--mode auto``: a peer mesh up to this many followers, a router beyond. Measured at N = 50 on 2
 cores (deploy/RUNTIME.md): the same steps/s, follower RSS 51 MB instead of 67 MB (one link per
 agent instead of N + 1), start-up 7 s instead of 9.5 s."""
@@ -67,6 +73,8 @@ class RunPlan:
     rerun_argv: tuple[str, ...]
     startup_timeout: float
     quiet: bool
+    transport: str = "tcp"
+    """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
 
 
 def _free_port() -> int:
@@ -96,6 +104,20 @@ class Launch:
         self.stop_signal: int | None = None
         self.t0 = time.time()
         self.py = [sys.executable, "-m", "poscon.coordinator.cli"]
+        self.sock_dir: Path | None = None
+        """Private directory of the run's Unix sockets (``--transport unix``), removed at the end."""
+
+    def _endpoint(self, name: str) -> str:
+        """A fresh listening endpoint for process ``name``."""
+        if self.plan.transport == "unix":
+            if self.sock_dir is None:  # short path under /tmp: a socket path has at most 107 bytes
+                self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-"))
+            return f"unixsock-stream/{self.sock_dir / name}.sock"
+        return f"tcp/127.0.0.1:{_free_port()}"
+
+    def cleanup(self) -> None:
+        if self.sock_dir is not None:
+            shutil.rmtree(self.sock_dir, ignore_errors=True)
 
     # -- start ---------------------------------------------------------------------------------
 
@@ -120,8 +142,8 @@ class Launch:
     def start_clock(self) -> str:
         """Start the clock on a free port; returns the endpoint agents connect to."""
         pl = self.plan
-        for _ in range(PORT_ATTEMPTS):
-            ep = f"tcp/127.0.0.1:{_free_port()}"
+        for attempt in range(PORT_ATTEMPTS):
+            ep = self._endpoint(f"clock{attempt}")
             argv = ["clock", pl.scenario_arg, "--design", str(pl.out / "design.json"), "--out", str(pl.out),
                     "--listen", ep, "--mode", "router" if pl.mode == "router" else "peer", "--progress",
                     "--startup-timeout", repr(pl.startup_timeout), *self._common(), *pl.rerun_argv]
@@ -159,11 +181,17 @@ class Launch:
     def start_agents(self, endpoint: str) -> None:
         pl = self.plan
         net = ["--connect", endpoint, "--mode", "client" if pl.mode == "router" else "peer"]
-        self._spawn("leader", ["leader", pl.scenario_arg, *self._common(), *net])
+
+        def listen(name: str) -> list[str]:
+            # a peer must listen where the others reach it (no relaying since Zenoh 1.9); with
+            # tcp the agent picks a free port itself, a socket path is chosen here
+            return ["--listen", self._endpoint(name)] if pl.mode != "router" and pl.transport == "unix" else []
+
+        self._spawn("leader", ["leader", pl.scenario_arg, *self._common(), *net, *listen("leader")])
         design = str(pl.out / "design.json")
         for f in pl.sc.followers:
             self._spawn(f"follower {f.id}", ["follower", pl.scenario_arg, "--id", str(f.id), "--design", design,
-                                             *self._common(), *net])
+                                             *self._common(), *net, *listen(f"follower{f.id}")])
 
     # -- run -----------------------------------------------------------------------------------
 
@@ -270,6 +298,9 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("auto", "peer", "router"), default="auto",
                    help="peer: a mesh of peers; router: the clock routes, agents are clients; auto (default): "
                         f"peer up to {AUTO_PEER_MAX} followers, router beyond")
+    p.add_argument("--transport", choices=("unix", "tcp"), default=DEFAULT_TRANSPORT,
+                   help="how the local processes talk: unix (Unix-domain sockets, the default on Linux) "
+                        "or tcp (loopback ports)")
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for every agent to be present (default 60)")
@@ -311,7 +342,8 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
     return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), run_id=run_id, steps=steps, seed=args.seed,
                    window=args.window, rate=args.rate, deadline=float(args.deadline), mode=mode,
-                   rerun_argv=_rerun_argv(args), startup_timeout=float(args.startup_timeout), quiet=args.quiet)
+                   rerun_argv=_rerun_argv(args), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
+                   transport=args.transport)
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
@@ -369,6 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if any(p.poll() is None for p in launch.procs.values()):
             launch.stop_all(grace=0.0 if launch.stop_signal is not None else None)
+        launch.cleanup()
         for s, h in old.items():
             signal.signal(s, h)
     if launch.stop_signal is not None:

@@ -68,13 +68,15 @@ def follower_rss(run_id: str) -> list[tuple[float, float]]:
     return out
 
 
-def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path) -> dict:
+def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path, transport: str | None = None) -> dict:
     run_id = "B" + uuid.uuid4().hex[:10]
     out = tmp / run_id
     argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
             "--run-id", run_id, "--rerun", "off", "--quiet", "--mode", mode]
     if window is not None:
         argv += ["--window", str(window)]
+    if transport is not None:
+        argv += ["--transport", transport]
     load = os.getloadavg()[0]
     t0 = time.time()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -96,7 +98,7 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path)
     return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
             "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
             "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss, "load": load, "window": rt.get("window"),
-            "mode": rt.get("mode"),
+            "mode": rt.get("mode"), "transport": transport or "default",
             "error": (s.get("error") or {}).get("message")}
 
 
@@ -109,6 +111,24 @@ def run_helics(ns: list[int], reps: int) -> str:
     return "\n".join(lines) if lines else (cp.stdout[-500:] + cp.stderr[-500:])
 
 
+def report(n: int, w: int | None, transport: str | None, steps: int, runs: list[dict]) -> None:
+        ok = [r for r in runs if r["ok"]]
+        if not ok:
+            print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
+            return
+        rate = [r["steps_per_s"] for r in ok]
+        start = [r["startup_s"] for r in ok]
+        target = TARGETS.get(n)
+        st = STARTUP_TARGETS.get(n)
+        print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
+              f"[{', '.join(f'{v:.0f}' for v in rate)}]"
+              + (f" (target {target})" if target else "")
+              + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
+              + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
+              + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
+
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ns", default="5,20,50", help="follower counts (5 = the paper example)")
@@ -116,11 +136,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--steps", type=int, default=None, help="T (default: 20000 / 5000 / 2000 for N = 5 / 20 / 50)")
     ap.add_argument("--mode", choices=("auto", "peer", "router"), default="auto")
+    ap.add_argument("--transports", default="", help="local transports to compare, e.g. unix,tcp "
+                    "(repetitions interleaved; default: poscon run's)")
     ap.add_argument("--helics", action="store_true", help="also run the HELICS peer benchmark (tcp core)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     a = ap.parse_args(argv)
     ns = [int(x) for x in a.ns.split(",")]
     windows = [int(x) for x in a.windows.split(",")] if a.windows else [None]
+    transports = a.transports.split(",") if a.transports else [None]
     print(f"# poscon runtime benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}  "
           f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME', '(poscon default)')}", flush=True)
     results = []
@@ -130,22 +153,14 @@ def main(argv: list[str] | None = None) -> int:
             scen = scenario_for(n, tmp)
             steps = a.steps or DEFAULT_STEPS.get(n, 2000)
             for w in windows:
-                runs = [one_run(scen, steps, w, a.mode, tmp) for _ in range(a.reps)]
-                ok = [r for r in runs if r["ok"]]
-                results += [dict(r, N=n, steps=steps) for r in runs]
-                if not ok:
-                    print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
-                    continue
-                rate = [r["steps_per_s"] for r in ok]
-                start = [r["startup_s"] for r in ok]
-                target = TARGETS.get(n)
-                st = STARTUP_TARGETS.get(n)
-                print(f"N={n:<3} {ok[0]['mode']:<6} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
-                      f"[{', '.join(f'{v:.0f}' for v in rate)}]"
-                      + (f" (target {target})" if target else "")
-                      + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
-                      + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
-                      + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
+                # repetitions interleaved across transports: a slow phase of the host hits each alike
+                by_tr: dict = {t: [] for t in transports}
+                for _ in range(a.reps):
+                    for t in transports:
+                        by_tr[t].append(one_run(scen, steps, w, a.mode, tmp, t))
+                for t, runs in by_tr.items():
+                    results += [dict(r, N=n, steps=steps) for r in runs]
+                    report(n, w, t, steps, runs)
         if a.helics:
             print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
     if a.json:
