@@ -23,6 +23,7 @@ same law, one kernel call instead of two or three.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -38,11 +39,6 @@ def matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
     """y = C x: C (G, q, n), x (G, n) -> (G, q)."""
     return matvec(C, x)
-
-
-def control(fb: "FollowerBatch", z: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """u = K1 z + K2 w = [K1 K2] [z; w], z = x (state feedback) or eta (output feedback). -> (G, m)."""
-    return matvec(fb.K12, np.concatenate((z, w), axis=-1))
 
 
 def plant_step(fb: "FollowerBatch", x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -61,15 +57,27 @@ def consensus_term(w_self: np.ndarray, slots: list[np.ndarray] | np.ndarray) -> 
     w_self (G, n0), rows sorted by non-increasing neighbour count; ``slots[s]`` (c_s, n0) holds the
     s-th neighbour of the first c_s rows (c_0 >= c_1 >= ...). An agent calls this with G = 1 and
     one (1, n0) array per neighbour (or one (1, D, n0) array); the simulator with all followers,
-    O(edges) work per step.
+    O(edges) work per step. The first slot's differences start the sum (assigned, not added to
+    zeros, so a row gets the same bits, signs of zeros included, in either layout): an agent's
+    step costs one subtraction per neighbour and one addition per neighbour after the first.
     """
     if isinstance(slots, np.ndarray):  # (G, D, n0): every row has D neighbours
         slots = [slots[:, s, :] for s in range(slots.shape[1])]
-    acc = np.zeros_like(w_self)
+    G = len(w_self)
+    acc: np.ndarray | None = None
     for nb in slots:
         c = len(nb)
-        acc[:c] += nb - w_self[:c]
-    return acc
+        if c == G:
+            if acc is None:
+                acc = nb - w_self
+            else:
+                acc += nb - w_self
+        elif acc is None:
+            acc = np.zeros_like(w_self)
+            acc[:c] = nb - w_self[:c]
+        else:
+            acc[:c] += nb - w_self[:c]
+    return np.zeros_like(w_self) if acc is None else acc
 
 
 def distributed_observer_step(A0: np.ndarray, mu: float, w: np.ndarray, wv: np.ndarray) -> np.ndarray:
@@ -93,7 +101,8 @@ class FollowerBatch:
     K2: np.ndarray  # (G, m, n0)
     K3: np.ndarray  # (G, n, q); zeros under state feedback
     F: np.ndarray   # (G, n, n) = A - K3 C
-    K12: np.ndarray   # (G, m, n + n0) = [K1 K2]
+    YU_SF: np.ndarray  # (G, q + m, n + n0) = [[C 0], [K1 K2]]: [y; u] from [x; w]
+    YU_OF: np.ndarray  # (G, q + m, 2n + n0) = [[C 0 0], [0 K1 K2]]: [y; u] from [x; eta; w]
     AB: np.ndarray    # (G, n, n + m) = [A B]
     FBK3: np.ndarray  # (G, n, n + m + q) = [F B K3]
 
@@ -104,13 +113,17 @@ class FollowerBatch:
         A, B, C, K1, K2, K3 = (np.ascontiguousarray(np.stack(a)) for a in zip(*models))
         F = np.ascontiguousarray(A - np.matmul(K3, C))
         cat = lambda *ms: np.ascontiguousarray(np.concatenate(ms, axis=-1))  # noqa: E731
-        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F, K12=cat(K1, K2), AB=cat(A, B),
-                             FBK3=cat(F, B, K3))
+        G, q, n = C.shape
+        zC, zK = np.zeros((G, q, K2.shape[2])), np.zeros((G, K1.shape[1], n))
+        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F,
+                             YU_SF=np.concatenate((cat(C, zC), cat(K1, K2)), axis=1),
+                             YU_OF=np.concatenate((cat(C, np.zeros((G, q, n)), zC), cat(zK, K1, K2)), axis=1),
+                             AB=cat(A, B), FBK3=cat(F, B, K3))
 
 
-@dataclass(frozen=True, eq=False)
-class StepOut:
-    """What one step emits at time k (before advancing)."""
+class StepOut(NamedTuple):
+    """What one step emits at time k (before advancing). A NamedTuple: built once per step by
+    every agent, where a frozen dataclass's ``__init__`` costs several times more."""
 
     y: np.ndarray  # (G, q)
     u: np.ndarray  # (G, m)
@@ -118,10 +131,16 @@ class StepOut:
 
 def follower_emit(fb: FollowerBatch, output_feedback: bool, x: np.ndarray, eta: np.ndarray,
                   w: np.ndarray) -> StepOut:
-    """y(k) and u(k) from the state at step k (needs no neighbour data)."""
-    y = output(fb.C, x)
-    u = control(fb, eta if output_feedback else x, w)
-    return StepOut(y=y, u=u)
+    """y(k) = C x(k) and u(k) = K1 z(k) + K2 w(k) from the state at step k (no neighbour data
+    needed), z = x (state feedback) or eta (output feedback), in one product:
+    [y; u] = [[C 0], [K1 K2]] [x; w] or [[C 0 0], [0 K1 K2]] [x; eta; w]. The zero blocks add
+    exact zeros (an agent's step is mostly per-call overhead: one product instead of two)."""
+    if output_feedback:
+        yu = matvec(fb.YU_OF, np.concatenate((x, eta, w), axis=-1))
+    else:
+        yu = matvec(fb.YU_SF, np.concatenate((x, w), axis=-1))
+    q = fb.C.shape[1]
+    return StepOut(yu[:, :q], yu[:, q:])
 
 
 def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, mu: float,

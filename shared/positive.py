@@ -177,7 +177,10 @@ def best_spectral_radius(A: np.ndarray, B: np.ndarray, sign: int = 0) -> Positiv
             hi = max(min(mid, r), lo)
     if best_K is None:
         raise SolverError("positive-stabilization LP: feasible points gave no nonnegative closed loop")
-    return PositiveStabilization(rho=best, lower=lo, K=best_K, sign=sign, lp_solves=lp.solves)
+    # An "infeasible" verdict holds only up to the LP's feasibility tolerance: near the boundary a
+    # gain found earlier can beat a mid the LP refused (seen by Hypothesis: by 2e-8). What is
+    # achieved bounds the infimum from above, so the bracket stays [min(lo, best), best].
+    return PositiveStabilization(rho=best, lower=min(lo, best), K=best_K, sign=sign, lp_solves=lp.solves)
 
 
 def design_target(rho_best: float, slack: float) -> float:

@@ -130,27 +130,25 @@ class ZenohBus:
         try:
             fn(*args)
         except BaseException as e:  # noqa: BLE001 -- surfaced through on_error, never swallowed
-            self.callback_errors += 1
-            if self.on_error is not None:
-                try:
-                    self.on_error(e)
-                except BaseException:  # noqa: BLE001
-                    pass
+            self._callback_failed(e)
 
-    def _direct(self, cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
+    def _callback_failed(self, e: BaseException) -> None:
+        self.callback_errors += 1
+        if self.on_error is not None:
+            try:
+                self.on_error(e)
+            except BaseException:  # noqa: BLE001
+                pass
+
+    @staticmethod
+    def _direct(cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
         """Run ``cb`` on the zenoh thread that received the sample (``indirect=False``).
 
         zenoh-python's default hands every sample to a Python thread of its own per subscriber:
         one more thread wake-up per message, which is most of a step's cost on a busy machine
         (measured: deploy/RUNTIME.md). Our callbacks are short and never block.
         """
-        pin = self._pin_thread_state
-
-        def pinned(sample: "zenoh.Sample") -> None:
-            pin()
-            cb(sample)
-
-        return zenoh.handlers.Callback(pinned, indirect=False)
+        return zenoh.handlers.Callback(cb, indirect=False)
 
     def _pin_thread_state(self) -> None:
         """Keep the Python thread state of the zenoh thread we are called on, for good.
@@ -160,7 +158,8 @@ class ZenohBus:
         destroys it (munmap, TLB shoot-down). One extra ``PyGILState_Ensure`` per thread, never
         released, keeps the counter above zero, so that state lives on and the GIL is still
         released after every callback (CPython's documented nesting). Measured: -40 % system
-        time per follower step, +14 % steps/s at N = 5 (deploy/RUNTIME.md)."""
+        time per follower step, +14 % steps/s at N = 5 (deploy/RUNTIME.md). Every callback calls
+        this first."""
         t = threading.get_ident()
         if t not in self._pinned:
             self._pinned.add(t)
@@ -172,17 +171,24 @@ class ZenohBus:
         return _ZPub(p)
 
     def subscribe(self, key: str, fn: Payload) -> None:
-        guard = self._guard
+        # the hot path: one Python frame per sample (pin, unwrap, call, surface errors)
+        pinned, pin, get_ident, failed = self._pinned, self._pin_thread_state, threading.get_ident, self._callback_failed
 
         def cb(sample: "zenoh.Sample") -> None:
-            guard(fn, sample.payload.to_bytes())
+            if get_ident() not in pinned:
+                pin()
+            try:
+                fn(sample.payload.to_bytes())
+            except BaseException as e:  # noqa: BLE001 -- surfaced through on_error
+                failed(e)
 
         self._owned.append(self._s.declare_subscriber(key, self._direct(cb)))
 
     def subscribe_keyed(self, key: str, fn: Keyed) -> None:
-        guard = self._guard
+        guard, pin = self._guard, self._pin_thread_state
 
         def cb(sample: "zenoh.Sample") -> None:
+            pin()
             guard(fn, str(sample.key_expr), sample.payload.to_bytes())
 
         self._owned.append(self._s.declare_subscriber(key, self._direct(cb)))

@@ -10,7 +10,7 @@ from poscon.shared import laws
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 6), st.integers(1, 6), st.integers(2, 300), st.integers(0, 2**31))
+@given(st.integers(1, 12), st.integers(1, 12), st.integers(2, 300), st.integers(0, 2**31))
 def test_matvec_slices_do_not_depend_on_batch_size(r, c, G, seed):
     rng = np.random.default_rng(seed)
     M, x, A = rng.normal(size=(G, r, c)), rng.normal(size=(G, c)), rng.normal(size=(r, c))
@@ -21,19 +21,25 @@ def test_matvec_slices_do_not_depend_on_batch_size(r, c, G, seed):
         assert np.allclose(full[g], M[g] @ x[g], rtol=1e-14, atol=1e-14)
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.integers(1, 5), st.integers(1, 40), st.integers(0, 2**31))
-def test_consensus_slots_equal_each_agents_own_sum(n0, G, seed):
-    """The simulator's slot layout gives every follower the bits its agent computes alone."""
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 40), st.integers(0, 2**31), st.booleans())
+def test_consensus_slots_equal_each_agents_own_sum(n0, G, seed, signed_zeros):
+    """The simulator's slot layout gives every follower the bits its agent computes alone (signs
+    of zeros included), and the sum is the plain one in neighbour order."""
     rng = np.random.default_rng(seed)
-    w = rng.normal(size=(G, n0))
+    if signed_zeros:  # differences of exactly +-0 and rows with no neighbour at all
+        pick = lambda *shape: rng.choice([0.0, -0.0, 1.0, -1.0], size=shape)  # noqa: E731
+    else:
+        pick = lambda *shape: rng.normal(size=shape)  # noqa: E731
+    w = pick(G, n0)
     deg = np.sort(rng.integers(0, 6, G))[::-1]  # non-increasing, as the layout requires
-    nbrs = [rng.normal(size=(d, n0)) for d in deg]
+    nbrs = [pick(d, n0) for d in deg]
     slots = [np.array([nbrs[r][s] for r in range(G) if deg[r] > s]).reshape(-1, n0) for s in range(int(deg[0]))]
     got = laws.consensus_term(w, slots)
     for r in range(G):
         alone = laws.consensus_term(w[r:r + 1], nbrs[r][None])  # the agent's call, (1, D, n0)
-        assert np.array_equal(alone[0], got[r])
+        as_rows = laws.consensus_term(w[r:r + 1], [v[None] for v in nbrs[r]])  # the follower's list
+        assert alone[0].tobytes() == got[r].tobytes() == as_rows[0].tobytes()
         ref = np.zeros(n0)
         for v in nbrs[r]:
             ref = ref + (v - w[r])
@@ -74,3 +80,25 @@ def test_output_feedback_error_dynamics():
         xn, en, wn = laws.follower_advance(fb, True, A0, 0.1, x, eta, w, out, rng.random((1, 2)))
         assert np.allclose(xn - en, ((A - K3 @ C) @ (x - eta)[0])[None], atol=1e-12)
         x, eta, w = xn, en, wn
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(1, 3), st.integers(1, 4), st.integers(1, 50),
+       st.integers(0, 2**31), st.booleans())
+def test_emit_is_y_equals_cx_and_u_equals_k1z_plus_k2w(n, m, q, n0, G, seed, of):
+    """The fused product [y; u] = [[C 0 (0)], [(0) K1 K2]] [x; (eta;) w] against the two formulas
+    of the paper, slice by slice, and batch independence of the fused product."""
+    rng = np.random.default_rng(seed)
+    mats = [(rng.normal(size=(n, n)), rng.normal(size=(n, m)), rng.normal(size=(q, n)), rng.normal(size=(m, n)),
+             rng.normal(size=(m, n0)), rng.normal(size=(n, q))) for _ in range(G)]
+    fb = laws.FollowerBatch.stack(mats)
+    x, eta, w = rng.normal(size=(G, n)), rng.normal(size=(G, n)), rng.normal(size=(G, n0))
+    out = laws.follower_emit(fb, of, x, eta, w)
+    assert out.y.shape == (G, q) and out.u.shape == (G, m)
+    for g in {0, G // 2, G - 1}:
+        A, B, C, K1, K2, K3 = mats[g]
+        z = eta[g] if of else x[g]
+        assert np.allclose(out.y[g], C @ x[g], rtol=1e-13, atol=1e-13)
+        assert np.allclose(out.u[g], K1 @ z + K2 @ w[g], rtol=1e-13, atol=1e-13)
+        one = laws.follower_emit(laws.FollowerBatch.stack([mats[g]]), of, x[g:g + 1], eta[g:g + 1], w[g:g + 1])
+        assert one.y.tobytes() == out.y[g].tobytes() and one.u.tobytes() == out.u[g].tobytes()
