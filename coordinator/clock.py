@@ -363,6 +363,7 @@ class Clock:
             "runtime": {
                 "run_id": self.run_id, "agents": len(self.agents), "window": self.window,
                 "rate": self.rate, "deadline": self.deadline, "mode": opts.mode or "peer",
+                "transport": opts.listen[0].split("/")[0] if opts.listen else None, "sched": opts.sched,
                 "last_complete_step": self.last_complete, "grants": self.grants_sent,
                 "roll_call_s": None if self.t_start is None else self.t_start - self.t_open,
                 "step0_wall_time": self.t_start_wall,

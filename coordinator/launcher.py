@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Sequence
 
-from poscon.shared.cliargs import DEFAULT_DEADLINE, RUN_ID_RE
+from poscon.shared.cliargs import DEFAULT_DEADLINE, RUN_ID_RE, add_sched_arg
 from poscon.shared.entry import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.protocol.messages import MAX_WINDOW
@@ -75,6 +75,8 @@ class RunPlan:
     quiet: bool
     transport: str = "tcp"
     """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
+    sched: str = "batch"
+    """Scheduling policy of every child (``--sched``, ``transport.apply_sched``)."""
 
 
 def _free_port() -> int:
@@ -110,8 +112,10 @@ class Launch:
     def _endpoint(self, name: str) -> str:
         """A fresh listening endpoint for process ``name``."""
         if self.plan.transport == "unix":
-            if self.sock_dir is None:  # short path under /tmp: a socket path has at most 107 bytes
-                self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-"))
+            if self.sock_dir is None:
+                # a socket path has at most 107 bytes: a long TMPDIR falls back to /tmp
+                base = tempfile.gettempdir()
+                self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-", dir=base if len(base) <= 48 else "/tmp"))
             return f"unixsock-stream/{self.sock_dir / name}.sock"
         return f"tcp/127.0.0.1:{_free_port()}"
 
@@ -134,7 +138,7 @@ class Launch:
 
     def _common(self) -> list[str]:
         pl = self.plan
-        out = ["--steps", str(pl.steps), "--run-id", pl.run_id, "--deadline", repr(pl.deadline)]
+        out = ["--steps", str(pl.steps), "--run-id", pl.run_id, "--deadline", repr(pl.deadline), "--sched", pl.sched]
         if pl.seed is not None:
             out += ["--seed", str(pl.seed)]
         return out
@@ -301,6 +305,7 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=("unix", "tcp"), default=DEFAULT_TRANSPORT,
                    help="how the local processes talk: unix (Unix-domain sockets, the default on Linux) "
                         "or tcp (loopback ports)")
+    add_sched_arg(p)
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for every agent to be present (default 60)")
@@ -343,7 +348,7 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), run_id=run_id, steps=steps, seed=args.seed,
                    window=args.window, rate=args.rate, deadline=float(args.deadline), mode=mode,
                    rerun_argv=_rerun_argv(args), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
-                   transport=args.transport)
+                   transport=args.transport, sched=args.sched)
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:

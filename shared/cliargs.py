@@ -10,6 +10,7 @@ config from these options), so ``--help`` stays instant.
     --mode M          peer | client | router (default: the config file's, else peer)
     --run-id ID       the run this process belongs to (in every key and every payload)
     --deadline S      seconds a step may take before the run is declared failed (default 2)
+    --sched P         batch | normal: the process's Linux scheduling policy (default batch)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 from .errors import ScenarioError
 
 MODES = ("peer", "client", "router")
+SCHED_POLICIES = ("batch", "normal")
 RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 DEFAULT_DEADLINE = 2.0
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
@@ -44,6 +46,10 @@ class RuntimeOptions:
     """Run id: a key segment and a payload field, so runs sharing a network never mix."""
     deadline: float = DEFAULT_DEADLINE
     """Seconds a step may take (and the bound on every shutdown wait)."""
+    sched: str = "batch"
+    """Linux scheduling policy of the process and its threads (``transport.apply_sched``):
+    ``batch`` (SCHED_BATCH: a woken process does not preempt a running one mid-step) or
+    ``normal`` (SCHED_OTHER)."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -56,6 +62,8 @@ class RuntimeOptions:
             if not ENDPOINT_RE.match(ep):
                 raise ScenarioError("--connect/--listen", f"not a Zenoh endpoint: {ep!r} "
                                     "(expected e.g. tcp/127.0.0.1:7447)")
+        if self.sched not in SCHED_POLICIES:
+            raise ScenarioError("--sched", f"must be one of {', '.join(SCHED_POLICIES)}, found {self.sched!r}")
         if self.config is not None and not self.config.is_file():
             raise ScenarioError(str(self.config), "no such Zenoh config file")
 
@@ -70,7 +78,7 @@ class RuntimeOptions:
             out += ["--config", str(self.config)]
         if self.mode is not None:
             out += ["--mode", self.mode]
-        out += ["--run-id", self.run_id, "--deadline", repr(self.deadline)]
+        out += ["--run-id", self.run_id, "--deadline", repr(self.deadline), "--sched", self.sched]
         return out
 
 
@@ -89,9 +97,16 @@ def add_runtime_args(parser: argparse.ArgumentParser, *, run_id_required: bool =
                    help="run id shared by every process of one run ([A-Za-z0-9_-], <= 64 chars)")
     g.add_argument("--deadline", type=float, default=DEFAULT_DEADLINE, metavar="SECONDS",
                    help=f"seconds a step may take before the run fails (default {DEFAULT_DEADLINE:g})")
+    add_sched_arg(g)
+
+
+def add_sched_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    parser.add_argument("--sched", choices=SCHED_POLICIES, default="batch",
+                        help="Linux scheduling policy: batch (default; a woken agent waits for the running "
+                             "one to block instead of preempting it mid-step) or normal")
 
 
 def runtime_options(ns: argparse.Namespace) -> RuntimeOptions:
     """The shared flags of a parsed namespace, validated (``ScenarioError`` names the flag)."""
     return RuntimeOptions(connect=tuple(ns.connect), listen=tuple(ns.listen), config=ns.config,
-                          mode=ns.mode, run_id=ns.run_id, deadline=float(ns.deadline))
+                          mode=ns.mode, run_id=ns.run_id, deadline=float(ns.deadline), sched=ns.sched)

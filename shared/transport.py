@@ -234,6 +234,7 @@ def open_bus(opts: RuntimeOptions) -> Iterator[ZenohBus]:
     it when its first session starts).
     """
     os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+    apply_sched(opts.sched)  # before zenoh starts its threads: they inherit the policy
     try:
         session = zenoh.open(zenoh_config(opts))
     except zenoh.ZError as e:
@@ -244,6 +245,25 @@ def open_bus(opts: RuntimeOptions) -> Iterator[ZenohBus]:
         yield bus
     finally:
         bus.close()
+
+
+def apply_sched(policy: str) -> bool:
+    """Put this thread (and the threads it starts later) under ``policy``; False where the OS
+    has no such policy (not Linux), which changes nothing else.
+
+    ``batch`` is SCHED_BATCH: same priority and share of the CPU as normal, but a process woken
+    by a message does not preempt the one running. Each agent works ~0.1 ms per wake-up and then
+    blocks, so the woken one waits at most that long, and no agent is interrupted mid-step with
+    its caches cold on return. Measured at N = 5 on 2 cores, interleaved: +12-15 % steps/s
+    (deploy/RUNTIME.md)."""
+    want = {"batch": getattr(os, "SCHED_BATCH", None), "normal": getattr(os, "SCHED_OTHER", None)}[policy]
+    if want is None or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, want, os.sched_param(0))
+    except OSError:
+        return False
+    return True
 
 
 def child_environment(base: dict[str, str] | None = None, threads: str | None = ONE_THREAD_RUNTIME) -> dict[str, str]:

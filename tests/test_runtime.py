@@ -10,10 +10,12 @@ from __future__ import annotations
 import json
 import os
 import selectors
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -46,8 +48,9 @@ rc = main(sys.argv[1:])
 heavy = sorted({m.split('.')[0] for m in sys.modules} & {'cvxpy', 'scipy', 'rerun', 'matplotlib'})
 st = {l.split(':')[0]: int(l.split()[1]) for l in open('/proc/self/status') if l.startswith(('VmHWM', 'RssAnon', 'RssFile'))}
 pss = sum(int(l.split()[1]) for l in open('/proc/self/smaps_rollup') if l.startswith('Pss:'))
+import os
 print(json.dumps({"rc": rc, "heavy": heavy, "peak_rss_mb": st['VmHWM'] / 1024, "anon_mb": st['RssAnon'] / 1024,
-                  "file_mb": st['RssFile'] / 1024, "pss_mb": pss / 1024}))
+                  "file_mb": st['RssFile'] / 1024, "pss_mb": pss / 1024, "sched": os.sched_getscheduler(0)}))
 """
 """A real follower process that reports, at its exit, which heavy modules it imported and its memory.
 
@@ -192,12 +195,13 @@ class Procs:
         self._clean = True
 
 
-def launch(tmp: Path, *args: str, run_id: str | None = None) -> tuple[subprocess.CompletedProcess, Path, str]:
+def launch(tmp: Path, *args: str, run_id: str | None = None,
+           env: dict[str, str] | None = None) -> tuple[subprocess.CompletedProcess, Path, str]:
     run_id = run_id or "L" + uuid.uuid4().hex[:10]
     out = tmp / f"run-{run_id}"
     try:
         cp = subprocess.run(CLI + ["run", *args, "--out", str(out), "--run-id", run_id, "--rerun", "off", "--quiet"],
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, text=True, timeout=120, env=env)
     finally:
         left = wait_gone(run_id, 10)
         for pid in left:
@@ -209,11 +213,19 @@ def launch(tmp: Path, *args: str, run_id: str | None = None) -> tuple[subprocess
 # -- exactness -----------------------------------------------------------------------------------
 
 
-def test_poscon_run_paper_reproduces_the_simulator(tmp_path):
-    cp, out, _ = launch(tmp_path, "paper", "--steps", "300")
+@pytest.mark.parametrize("transport", ["unix", "tcp"])
+def test_poscon_run_paper_reproduces_the_simulator(tmp_path, transport):
+    sockets = Path(tempfile.mkdtemp(prefix="pt-", dir="/tmp"))  # the launcher's TMPDIR: short paths
+    try:
+        cp, out, _ = launch(tmp_path, "paper", "--steps", "300", "--transport", transport,
+                            env=dict(os.environ, TMPDIR=str(sockets)))
+        assert list(sockets.iterdir()) == [], "socket directory left behind"
+    finally:
+        shutil.rmtree(sockets, ignore_errors=True)
     assert cp.returncode == 0, cp.stderr
     assert "ok, steps 0..300" in cp.stdout and "steps/s" in cp.stdout
     s = summary(out)
+    assert s["runtime"]["transport"] == {"unix": "unixsock-stream", "tcp": "tcp"}[transport]
     assert s["status"] == "ok" and s["dropped"]["total"] == {}
     assert s["runtime"]["last_complete_step"] == 300 and s["runtime"]["agents"] == 6
     assert_exact(out, load_scenario("paper"))
@@ -297,6 +309,7 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
         assert_exact(run.out, sc)
         probe = json.loads(run.procs["follower 1"].stdout.read().decode().strip().splitlines()[-1])
         assert probe["rc"] == 0 and probe["heavy"] == [], probe
+        assert probe["sched"] == getattr(os, "SCHED_BATCH", probe["sched"]), probe  # --sched batch, the default
         assert probe["pss_mb"] <= 60 and probe["anon_mb"] <= 30, probe  # RSS: see PROBE
         assert probe["peak_rss_mb"] <= 70, probe  # VmHWM (ru_maxrss would count the forked pytest image)
     finally:

@@ -60,7 +60,10 @@ def follower_rss(run_id: str) -> list[tuple[float, float]]:
             cmd = (d / "cmdline").read_bytes().split(b"\0")
             if run_id.encode() not in cmd or b"follower" not in cmd:
                 continue
-            rss = next(int(x.split()[1]) for x in (d / "status").read_text().splitlines() if x.startswith("VmRSS:"))
+            rss = next((int(x.split()[1]) for x in (d / "status").read_text().splitlines()
+                        if x.startswith("VmRSS:")), None)
+            if rss is None:  # exiting (a zombie has no VmRSS)
+                continue
             pss = sum(int(x.split()[1]) for x in (d / "smaps_rollup").read_text().splitlines() if x.startswith("Pss:"))
             out.append((rss / 1024, pss / 1024))
         except OSError:
