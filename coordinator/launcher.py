@@ -164,6 +164,8 @@ class Launch:
             clock.wait(timeout=5)
             if self.stop_signal is not None:
                 raise KeyboardInterrupt
+            if clock.returncode == EXIT_INVALID:  # it said why on stderr; another port changes nothing
+                raise ScenarioError("poscon clock", "refused its arguments (see its message above)")
         raise RunError(f"the clock could not listen on a free loopback port ({PORT_ATTEMPTS} attempts)",
                        agent="clock", step=-1)
 
@@ -318,12 +320,14 @@ def run_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _rerun_argv(args: argparse.Namespace) -> tuple[str, ...]:
-    """The --rerun flags to pass on to the clock (``rerun_sink.rerun_argv``, the inverse of its parser)."""
+def _rerun_argv(args: argparse.Namespace, out: Path) -> tuple[str, ...]:
+    """The --rerun flags to pass on to the clock (``rerun_sink.rerun_argv``, the inverse of its
+    parser), validated here first: a bad combination is exit 2 before any process starts."""
     try:
-        from poscon.coordinator.rerun_sink import rerun_argv
+        from poscon.coordinator.rerun_sink import options_from_args, rerun_argv
     except ImportError:  # the stand-in parser above: plain mode words
         return tuple(w for mode in getattr(args, "rerun", None) or [] for w in ("--rerun", mode))
+    options_from_args(args, out)
     return tuple(rerun_argv(args))
 
 
@@ -347,7 +351,7 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
     return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), run_id=run_id, steps=steps, seed=args.seed,
                    window=args.window, rate=args.rate, deadline=float(args.deadline), mode=mode,
-                   rerun_argv=_rerun_argv(args), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
+                   rerun_argv=_rerun_argv(args, out), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
                    transport=args.transport, sched=args.sched)
 
 

@@ -52,11 +52,13 @@ import os
 print(json.dumps({"rc": rc, "heavy": heavy, "peak_rss_mb": st['VmHWM'] / 1024, "anon_mb": st['RssAnon'] / 1024,
                   "file_mb": st['RssFile'] / 1024, "pss_mb": pss / 1024, "sched": os.sched_getscheduler(0)}))
 """
-"""A real follower process that reports, at its exit, which heavy modules it imported and its memory.
+"""A real follower process that reports, at its exit, which heavy modules it imported, its memory
+and its scheduling policy.
 
 RSS counts the pages of shared libraries (the 33 MB zenoh .so, numpy's OpenBLAS) that happen to be
-mapped, which depends on the page cache (51 MB in a warm venv, 61 MB in a freshly installed one, the
-same code): the test bounds PSS, the process's proportional share, and its private memory."""
+mapped, which depends on the page cache (49-55 MB measured on Dec 12 in warm and fresh venvs; once
+61 MB in a freshly installed one, the same code): the test bounds PSS, the process's proportional
+share, and its private memory tightly, and the peak RSS loosely. ``bench_runtime.py`` reports RSS."""
 
 
 def free_port() -> int:

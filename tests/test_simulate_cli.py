@@ -48,6 +48,10 @@ def test_simulate_state_feedback_has_no_eta(tmp_path):
     (["simulate", "paper", "--steps", "0"], "--steps"),
     (["montecarlo", "paper", "--runs", "0"], "--runs"),
     (["reproduce", "something"], "only 'paper'"),
+    (["run", "paper", "--rerun", "off", "--rerun", "save"], "'off' cannot be combined"),
+    (["run", "paper", "--window", "0"], "--window"),
+    (["run", "paper", "--transport", "carrier-pigeon"], "--transport"),
+    (["run", "paper", "--sched", "fifo"], "--sched"),
 ])
 def test_bad_input_exits_2_without_traceback(tmp_path, args, needle):
     r = poscon(*args, "--out", str(tmp_path / "x"))

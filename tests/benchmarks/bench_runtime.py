@@ -10,7 +10,8 @@ and followers as processes, Zenoh peers on loopback). Figures:
 
 - steps/s: T / (time from the first grant to the last complete step), from ``summary.json``;
 - start-up: from spawning ``poscon run`` to the clock's first grant (step 0), wall clock;
-- follower RSS: the largest VmRSS seen in any follower process (sampled every 50 ms);
+- follower RSS: the largest peak resident set (VmHWM) of any follower, read every 0.5 s; PSS
+  (the process's share of shared pages) once per run, a few seconds in;
 - load: the 1-minute load average before each run (other work on the machine skews figures).
 
 N = 20 and 50 use ``generate_scenario(N, seed=1, extra_edges=0)``: per graph a random spanning
@@ -49,26 +50,41 @@ def scenario_for(n: int, tmp: Path) -> str:
     return str(path)
 
 
-def follower_rss(run_id: str) -> list[tuple[float, float]]:
-    """(VmRSS, Pss) in MB of every follower of the run. RSS counts whatever pages of the shared
-    libraries happen to be mapped (it varies with the page cache); PSS is the process's share."""
-    out = []
+SAMPLE_EVERY = 0.5
+"""Seconds between memory samples. Reading /proc/PID/smaps_rollup walks the process's mappings
+under its mmap lock: sampled every 50 ms it slowed the N = 5 run it measured by ~25 %."""
+
+
+def follower_pids(run_id: str) -> list[int]:
+    pids = []
     for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().split(b"\0")
-            if run_id.encode() not in cmd or b"follower" not in cmd:
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
                 continue
-            rss = next((int(x.split()[1]) for x in (d / "status").read_text().splitlines()
-                        if x.startswith("VmRSS:")), None)
-            if rss is None:  # exiting (a zombie has no VmRSS)
-                continue
-            pss = sum(int(x.split()[1]) for x in (d / "smaps_rollup").read_text().splitlines() if x.startswith("Pss:"))
-            out.append((rss / 1024, pss / 1024))
-        except OSError:
-            continue
-    return out
+            if run_id.encode() in cmd and b"follower" in cmd:
+                pids.append(int(d.name))
+    return pids
+
+
+def peak_rss(pid: int) -> float | None:
+    """VmHWM (peak resident set) in MB; None once the process is exiting. Cheap: no page walk.
+    RSS counts whatever pages of the shared libraries happen to be mapped (page-cache state)."""
+    try:
+        st = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    return next((int(x.split()[1]) / 1024 for x in st.splitlines() if x.startswith("VmHWM:")), None)
+
+
+def pss(pid: int) -> float | None:
+    """Proportional set size in MB (the process's share of shared pages); walks the page tables."""
+    try:
+        return sum(int(x.split()[1]) for x in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
+                   if x.startswith("Pss:")) / 1024
+    except OSError:
+        return None
 
 
 def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path, transport: str | None = None) -> dict:
@@ -83,13 +99,16 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path,
     load = os.getloadavg()[0]
     t0 = time.time()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    rss = pss = 0.0
+    rss = pss_max = 0.0
+    samples = 0
     while p.poll() is None:
-        seen = follower_rss(run_id)
-        rss = max([rss, *(r for r, _ in seen)])
-        pss = max([pss, *(q for _, q in seen)])
+        pids = follower_pids(run_id)
+        rss = max([rss, *(v for v in map(peak_rss, pids) if v is not None)])
+        samples += bool(pids)
+        if samples == 4:  # PSS once, a few seconds in
+            pss_max = max([0.0, *(v for v in map(pss, pids) if v is not None)])
         try:
-            p.wait(timeout=0.05)
+            p.wait(timeout=SAMPLE_EVERY)
         except subprocess.TimeoutExpired:
             pass
     stdout, stderr = p.communicate()
@@ -100,7 +119,7 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path,
     rt = s["runtime"]
     return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
             "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
-            "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss, "load": load, "window": rt.get("window"),
+            "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss_max, "load": load, "window": rt.get("window"),
             "mode": rt.get("mode"), "transport": transport or "default",
             "error": (s.get("error") or {}).get("message")}
 
