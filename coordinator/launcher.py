@@ -2,19 +2,22 @@
 
 1. loads the scenario (default ``paper``), computes the design once (``resolve_design``) and writes
    it to ``DIR/design.json``: every process reads its gains from there;
-2. starts the clock (listening on a free loopback port it was given; retried on another port if
-   that one is taken meanwhile), waits for it to listen, then the leader and every follower, each
-   a separate OS process (``subprocess``, never fork) in one process group;
+2. starts the clock (listening on a fresh Unix socket in a private directory, ``--transport
+   unix``, the default on Linux, or on a free loopback port, ``--transport tcp``, retried on
+   another if that one is taken meanwhile), waits for it to listen, then the leader and every
+   follower, each a separate OS process (``subprocess``, never fork) in one process group, under
+   ``--sched`` (SCHED_BATCH by default);
 3. shows progress, waits for the end, prints the summary, exits with the clock's status.
 
 Topology (``--mode``, default ``auto``: peer up to 20 followers, router beyond): ``peer`` -- every process is a Zenoh peer listening on its own
-free loopback port, all connect to the clock, gossip links them directly (peers do not relay since
+socket or free loopback port, all connect to the clock, gossip links them directly (peers do not relay since
 Zenoh 1.9); ``router`` -- the clock's session is a router and every agent a client of it.
 Each run has a unique run id (in every key and payload), so two runs side by side never mix.
 
 Nothing is left behind: Ctrl-C or SIGTERM of the launcher asks the clock to stop (it sends End and
 writes the partial record), then terminates and finally kills the process group, each step bounded
 by the deadline; the children also get SIGTERM if the launcher itself dies (PR_SET_PDEATHSIG).
+The socket directory is removed on every way out but SIGKILL of the launcher itself.
 """
 
 from __future__ import annotations
@@ -25,9 +28,9 @@ import json
 import os
 import secrets
 import selectors
+import shutil
 import signal
 import socket
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -46,13 +49,12 @@ LISTEN_TIMEOUT = 30.0
 """Seconds the clock may take to open its session and listen."""
 PORT_ATTEMPTS = 5
 AUTO_PEER_MAX = 20
-UNIX_AVAILABLE = hasattr(socket, "AF_UNIX") and sys.platform.startswith("linux")
-DEFAULT_TRANSPORT = "unix" if UNIX_AVAILABLE else "tcp"
-"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, but a message
-costs about half the kernel time of loopback TCP (measured: deploy/RUNTIME.md)."""
 """``--mode auto``: a peer mesh up to this many followers, a router beyond. Measured at N = 50 on 2
 cores (deploy/RUNTIME.md): the same steps/s, follower RSS 51 MB instead of 67 MB (one link per
 agent instead of N + 1), start-up 7 s instead of 9.5 s."""
+DEFAULT_TRANSPORT = "unix" if hasattr(socket, "AF_UNIX") and sys.platform.startswith("linux") else "tcp"
+"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, but a message
+costs about half the kernel time of loopback TCP (measured: deploy/RUNTIME.md)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,7 +75,7 @@ class RunPlan:
     rerun_argv: tuple[str, ...]
     startup_timeout: float
     quiet: bool
-    transport: str = "tcp"
+    transport: str = DEFAULT_TRANSPORT
     """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
     sched: str = "batch"
     """Scheduling policy of every child (``--sched``, ``transport.apply_sched``)."""
@@ -115,7 +117,11 @@ class Launch:
             if self.sock_dir is None:
                 # a socket path has at most 107 bytes: a long TMPDIR falls back to /tmp
                 base = tempfile.gettempdir()
-                self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-", dir=base if len(base) <= 48 else "/tmp"))
+                try:
+                    self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-", dir=base if len(base) <= 48 else "/tmp"))
+                except OSError as e:
+                    raise RunError(f"cannot create a directory for the run's Unix sockets ({e}); "
+                                   "use --transport tcp") from None
             return f"unixsock-stream/{self.sock_dir / name}.sock"
         return f"tcp/127.0.0.1:{_free_port()}"
 

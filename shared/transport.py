@@ -254,8 +254,8 @@ def apply_sched(policy: str) -> bool:
     ``batch`` is SCHED_BATCH: same priority and share of the CPU as normal, but a process woken
     by a message does not preempt the one running. Each agent works ~0.1 ms per wake-up and then
     blocks, so the woken one waits at most that long, and no agent is interrupted mid-step with
-    its caches cold on return. Measured at N = 5 on 2 cores, interleaved: +12-15 % steps/s
-    (deploy/RUNTIME.md)."""
+    its caches cold on return. Measured at N = 5 on 2 cores, four interleaved sets: medians
+    +5 % to +14 % steps/s, involuntary context switches per step 0.18 -> 0.003 (deploy/RUNTIME.md)."""
     want = {"batch": getattr(os, "SCHED_BATCH", None), "normal": getattr(os, "SCHED_OTHER", None)}[policy]
     if want is None or not hasattr(os, "sched_setscheduler"):
         return False

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -375,8 +376,10 @@ def test_killing_a_follower_ends_the_run_cleanly_with_its_name(tmp_path):
 def test_ctrl_c_of_the_launcher_leaves_no_process_behind(tmp_path):
     run_id = "C" + uuid.uuid4().hex[:10]
     out = tmp_path / "run"
+    sockets = Path(tempfile.mkdtemp(prefix="pt-", dir="/tmp"))  # the launcher's TMPDIR: short paths
     p = subprocess.Popen(CLI + ["run", "paper", "--steps", "1000000", "--out", str(out), "--run-id", run_id,
-                                "--rerun", "off"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                "--rerun", "off"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         env=dict(os.environ, TMPDIR=str(sockets)))
     try:
         sel = selectors.DefaultSelector()
         sel.register(p.stderr, selectors.EVENT_READ)
@@ -390,6 +393,7 @@ def test_ctrl_c_of_the_launcher_leaves_no_process_behind(tmp_path):
         rc = p.wait(timeout=10)
         assert rc == 130
         assert wait_gone(run_id, 3) == []
+        assert list(sockets.iterdir()) == [], "socket directory left behind"
         s = summary(out)
         assert s["status"] == "aborted" and s["runtime"]["last_complete_step"] >= 0
         traj = load_trajectory(out)
@@ -402,6 +406,7 @@ def test_ctrl_c_of_the_launcher_leaves_no_process_behind(tmp_path):
             os.kill(pid, signal.SIGKILL)
         p.stdout.close()
         p.stderr.close()
+        shutil.rmtree(sockets, ignore_errors=True)
 
 
 def test_two_runs_side_by_side_do_not_interfere(tmp_path):
@@ -427,3 +432,25 @@ def test_two_runs_side_by_side_do_not_interfere(tmp_path):
                 p.wait(timeout=5)
             for pid in run_processes(rid):
                 os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policies")
+def test_apply_sched_sets_the_policy_of_the_calling_thread_and_its_children():
+    from poscon.shared.transport import apply_sched
+
+    seen: dict[str, int] = {}
+
+    def body() -> None:
+        assert apply_sched("batch")
+        child = threading.Thread(target=lambda: seen.setdefault("child", os.sched_getscheduler(0)))
+        child.start()
+        child.join()
+        seen["self"] = os.sched_getscheduler(0)
+        assert apply_sched("normal")
+        seen["after"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=body)  # a thread of its own: the test process keeps its policy
+    t.start()
+    t.join()
+    assert seen == {"child": os.SCHED_BATCH, "self": os.SCHED_BATCH, "after": os.SCHED_OTHER}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER

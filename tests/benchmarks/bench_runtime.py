@@ -134,21 +134,20 @@ def run_helics(ns: list[int], reps: int) -> str:
 
 
 def report(n: int, w: int | None, transport: str | None, steps: int, runs: list[dict]) -> None:
-        ok = [r for r in runs if r["ok"]]
-        if not ok:
-            print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
-            return
-        rate = [r["steps_per_s"] for r in ok]
-        start = [r["startup_s"] for r in ok]
-        target = TARGETS.get(n)
-        st = STARTUP_TARGETS.get(n)
-        print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
-              f"[{', '.join(f'{v:.0f}' for v in rate)}]"
-              + (f" (target {target})" if target else "")
-              + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
-              + f"  follower RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
-              + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
-
+    ok = [r for r in runs if r["ok"]]
+    if not ok:
+        print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
+        return
+    rate = [r["steps_per_s"] for r in ok]
+    start = [r["startup_s"] for r in ok]
+    target = TARGETS.get(n)
+    st = STARTUP_TARGETS.get(n)
+    print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
+          f"[{', '.join(f'{v:.0f}' for v in rate)}]"
+          + (f" (target {target})" if target else "")
+          + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
+          + f"  follower peak RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
+          + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
