@@ -47,7 +47,7 @@ from poscon.shared.graphs import neighbours, possible_neighbours
 from poscon.shared.protocol import codec, keys
 from poscon.shared.protocol.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report, Shapes
 from poscon.shared.scenario import Scenario, initial_states, load_scenario
-from poscon.shared.transport import Bus, SignalStop, open_bus, quiet_gc
+from poscon.shared.transport import Bus, SignalStop, apply_sched, open_bus, quiet_gc
 
 _EMPTY: dict = {}
 
@@ -443,6 +443,7 @@ def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGa
 def run_agent(agent_factory, opts: RuntimeOptions) -> int:
     """Open the bus, run the agent to its end, close everything (also on SIGINT/SIGTERM)."""
     stop = threading.Event()
+    apply_sched(opts.sched)  # before zenoh starts its threads: they inherit the policy
     with SignalStop(stop) as sig:
         with open_bus(opts) as bus:
             agent = agent_factory(bus)

@@ -42,7 +42,7 @@ from poscon.shared.protocol import codec, keys
 from poscon.shared.protocol.messages import DROP_REASONS, MAX_WINDOW, End, Grant, Shapes
 from poscon.shared.record import TrajectoryBuilder, write_run_dir
 from poscon.shared.scenario import Scenario, load_scenario, switching_signal
-from poscon.shared.transport import Bus, SignalStop, open_bus, quiet_gc
+from poscon.shared.transport import Bus, SignalStop, apply_sched, open_bus, quiet_gc
 
 DEFAULT_WINDOW = 64
 """Measured choice (deploy/RUNTIME.md): on 2 cores the rate rises up to W = 32-64, flat beyond."""
@@ -459,6 +459,7 @@ def default_out(sc: Scenario, run_id: str) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     args = clock_parser().parse_args(argv)
     opts = runtime_options(args)
+    apply_sched(opts.sched)  # before zenoh and Rerun start threads: they inherit the policy
     sc = load_scenario(args.scenario)
     T = sc.steps if args.steps is None else args.steps
     if T < 1:

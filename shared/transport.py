@@ -234,7 +234,6 @@ def open_bus(opts: RuntimeOptions) -> Iterator[ZenohBus]:
     it when its first session starts).
     """
     os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
-    apply_sched(opts.sched)  # before zenoh starts its threads: they inherit the policy
     try:
         session = zenoh.open(zenoh_config(opts))
     except zenoh.ZError as e:
@@ -249,7 +248,9 @@ def open_bus(opts: RuntimeOptions) -> Iterator[ZenohBus]:
 
 def apply_sched(policy: str) -> bool:
     """Put this thread (and the threads it starts later) under ``policy``; False where the OS
-    has no such policy (not Linux), which changes nothing else.
+    has no such policy (not Linux), which changes nothing else. The runtime programs call it
+    first thing in ``main`` (``RuntimeOptions.sched``), before zenoh or Rerun start threads;
+    ``open_bus`` does not, so a library user's process keeps its policy.
 
     ``batch`` is SCHED_BATCH: same priority and share of the CPU as normal, but a process woken
     by a message does not preempt the one running. Each agent works ~0.1 ms per wake-up and then

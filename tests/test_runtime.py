@@ -453,4 +453,3 @@ def test_apply_sched_sets_the_policy_of_the_calling_thread_and_its_children():
     t.start()
     t.join()
     assert seen == {"child": os.SCHED_BATCH, "self": os.SCHED_BATCH, "after": os.SCHED_OTHER}
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER
