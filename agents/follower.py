@@ -392,10 +392,8 @@ class FollowerAgent(AgentBase):
         self.w = laws.distributed_observer_step(self.A0, self.mu, w_prev, wv)
         if k + 1 <= self.upto:
             self._send_w(k + 1)
-        out, fb = self.out, self.fb
-        if self.of:
-            self.eta = laws.local_observer_step(fb, self.eta, out.u, out.y)
-        self.x = laws.plant_step(fb, self.x, out.u)
+        out = self.out
+        self.x, self.eta = laws.plant_step(self.fb, self.of, self.x, self.eta, out.u, out.y)
         self.k = k + 1
         self.published = False
 

@@ -14,10 +14,12 @@ Shapes: n_i = n, leader n0, inputs m, outputs q. Step k -> k+1 for follower i:
     eta_i(k+1)= (A_i - K3_i C_i) eta_i(k) + B_i u_i(k) + K3_i y_i(k)
     w_vi(k)   = sum_j a_ij(k) (w_j(k) - w_i(k)),  w_0 = x_0,  summed in ``graphs.neighbours`` order
     w_i(k+1)  = A_0 w_i(k) + mu A_0 w_vi(k)  computed as  A_0 (w_i(k) + mu w_vi(k))
-
-Each sum of products is one product with a block matrix (``FollowerBatch.AB`` = [A B], ...): the
-same law, one kernel call instead of two or three.
     x_0(k+1)  = A_0 x_0(k)
+
+Each group of sums of products is one product with a block matrix (``FollowerBatch.YU_SF``,
+``YU_OF``, ``AB``, ``STEP_OF``): the same laws, one kernel call instead of two or three, which is
+what a step of 3-vectors costs (zero blocks add exact zeros; once a value has overflowed to inf,
+they turn it into nan instead).
 """
 
 from __future__ import annotations
@@ -41,14 +43,21 @@ def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
     return matvec(C, x)
 
 
-def plant_step(fb: "FollowerBatch", x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x(k+1) = A x + B u = [A B] [x; u]. -> (G, n)."""
-    return matvec(fb.AB, np.concatenate((x, u), axis=-1))
+def plant_step(fb: "FollowerBatch", output_feedback: bool, x: np.ndarray, eta: np.ndarray,
+               u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x(k+1), eta(k+1)): the plant and, under output feedback, the local observer.
 
+        x(k+1)   = A x + B u                      = [A B] [x; u]
+        eta(k+1) = (A - K3 C) eta + B u + K3 y    = [F B K3] [eta; u; y]
 
-def local_observer_step(fb: "FollowerBatch", eta: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """eta(k+1) = (A - K3 C) eta + B u + K3 y = [F B K3] [eta; u; y]. -> (G, n)."""
-    return matvec(fb.FBK3, np.concatenate((eta, u, y), axis=-1))
+    Under output feedback both in one product, [[A 0 B 0], [0 F B K3]] [x; eta; u; y] (the zero
+    blocks add exact zeros; on 3-vectors a product is mostly per-call cost). Under state feedback
+    eta stays as it is. -> (G, n), (G, n)."""
+    if output_feedback:
+        xe = matvec(fb.STEP_OF, np.concatenate((x, eta, u, y), axis=-1))
+        n = x.shape[-1]
+        return xe[:, :n], xe[:, n:]
+    return matvec(fb.AB, np.concatenate((x, u), axis=-1)), eta
 
 
 def consensus_term(w_self: np.ndarray, slots: list[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -103,8 +112,8 @@ class FollowerBatch:
     F: np.ndarray   # (G, n, n) = A - K3 C
     YU_SF: np.ndarray  # (G, q + m, n + n0) = [[C 0], [K1 K2]]: [y; u] from [x; w]
     YU_OF: np.ndarray  # (G, q + m, 2n + n0) = [[C 0 0], [0 K1 K2]]: [y; u] from [x; eta; w]
-    AB: np.ndarray    # (G, n, n + m) = [A B]
-    FBK3: np.ndarray  # (G, n, n + m + q) = [F B K3]
+    AB: np.ndarray    # (G, n, n + m) = [A B]: x(k+1) from [x; u]
+    STEP_OF: np.ndarray  # (G, 2n, 2n + m + q) = [[A 0 B 0], [0 F B K3]]: [x; eta](k+1) from [x; eta; u; y]
 
     @staticmethod
     def stack(models: list[tuple[np.ndarray, ...]]) -> "FollowerBatch":
@@ -118,7 +127,9 @@ class FollowerBatch:
         return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F,
                              YU_SF=np.concatenate((cat(C, zC), cat(K1, K2)), axis=1),
                              YU_OF=np.concatenate((cat(C, np.zeros((G, q, n)), zC), cat(zK, K1, K2)), axis=1),
-                             AB=cat(A, B), FBK3=cat(F, B, K3))
+                             AB=cat(A, B),
+                             STEP_OF=np.concatenate((cat(A, np.zeros_like(A), B, np.zeros_like(K3)),
+                                                     cat(np.zeros_like(A), F, B, K3)), axis=1))
 
 
 class StepOut(NamedTuple):
@@ -147,7 +158,6 @@ def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, m
                      x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut,
                      wv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x, eta, w) at k+1 from the state at k, what it emitted, and the consensus term w_v(k)."""
-    x_next = plant_step(fb, x, out.u)
-    eta_next = local_observer_step(fb, eta, out.u, out.y) if output_feedback else eta
+    x_next, eta_next = plant_step(fb, output_feedback, x, eta, out.u, out.y)
     w_next = distributed_observer_step(A0, mu, w, wv)
     return x_next, eta_next, w_next

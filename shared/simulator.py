@@ -109,10 +109,8 @@ class Stepper:
         slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
         wv = laws.consensus_term(self.w.take(t.perm, axis=0), slots).take(t.inverse, axis=0)
         for gi, g in enumerate(self.groups):
-            u, y = self.u[gi], self.y[gi]
-            if self.output_feedback:
-                self.eta[gi] = laws.local_observer_step(g.fb, self.eta[gi], u, y)
-            self.x[gi] = laws.plant_step(g.fb, self.x[gi], u)
+            self.x[gi], self.eta[gi] = laws.plant_step(g.fb, self.output_feedback, self.x[gi], self.eta[gi],
+                                                       self.u[gi], self.y[gi])
         self.w = laws.distributed_observer_step(self.A0, self.mu, self.w, wv)
         self.x0 = laws.leader_step(self.A0, self.x0)
 

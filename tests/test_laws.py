@@ -102,3 +102,25 @@ def test_emit_is_y_equals_cx_and_u_equals_k1z_plus_k2w(n, m, q, n0, G, seed, of)
         assert np.allclose(out.u[g], K1 @ z + K2 @ w[g], rtol=1e-13, atol=1e-13)
         one = laws.follower_emit(laws.FollowerBatch.stack([mats[g]]), of, x[g:g + 1], eta[g:g + 1], w[g:g + 1])
         assert one.y.tobytes() == out.y[g].tobytes() and one.u.tobytes() == out.u[g].tobytes()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(1, 3), st.integers(1, 50), st.integers(0, 2**31),
+       st.booleans())
+def test_plant_step_is_ax_plus_bu_and_the_local_observer(n, m, q, G, seed, of):
+    """x(k+1) = A x + B u and eta(k+1) = (A - K3 C) eta + B u + K3 y (fused into one product under
+    output feedback), against the paper's formulas slice by slice; batch independence."""
+    rng = np.random.default_rng(seed)
+    mats = [(rng.normal(size=(n, n)), rng.normal(size=(n, m)), rng.normal(size=(q, n)), rng.normal(size=(m, n)),
+             rng.normal(size=(m, 2)), rng.normal(size=(n, q))) for _ in range(G)]
+    fb = laws.FollowerBatch.stack(mats)
+    x, eta, u, y = rng.normal(size=(G, n)), rng.normal(size=(G, n)), rng.normal(size=(G, m)), rng.normal(size=(G, q))
+    xn, en = laws.plant_step(fb, of, x, eta, u, y)
+    for g in {0, G // 2, G - 1}:
+        A, B, C, K1, K2, K3 = mats[g]
+        assert np.allclose(xn[g], A @ x[g] + B @ u[g], rtol=1e-13, atol=1e-13)
+        want_eta = (A - K3 @ C) @ eta[g] + B @ u[g] + K3 @ y[g] if of else eta[g]
+        assert np.allclose(en[g], want_eta, rtol=1e-13, atol=1e-13)
+        one = laws.plant_step(laws.FollowerBatch.stack([mats[g]]), of, x[g:g + 1], eta[g:g + 1], u[g:g + 1],
+                              y[g:g + 1])
+        assert one[0].tobytes() == xn[g].tobytes() and one[1].tobytes() == en[g].tobytes()
