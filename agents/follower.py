@@ -63,6 +63,8 @@ class AgentBase:
     """
 
     agent_id: int
+    needs_sigma = True
+    """Whether this agent keeps sigma(k) from the grants (the leader's laws do not use it)."""
     peers: frozenset[int]
     """Agents whose tokens must be seen before Ready (those we publish to or receive from)."""
 
@@ -134,10 +136,11 @@ class AgentBase:
             if self.started_at is None:
                 self.started_at = self.last_heard
             self.window = g.window
-            floor = self.sigma_floor
-            for j, p in enumerate(g.sigma):
-                if g.first + j >= floor:
-                    self.sigma.setdefault(g.first + j, p)
+            if self.needs_sigma:
+                floor = self.sigma_floor
+                for j, p in enumerate(g.sigma):
+                    if g.first + j >= floor:
+                        self.sigma.setdefault(g.first + j, p)
             if g.upto > self.upto:
                 self.upto = min(g.upto, self.T)
             self._on_grant_locked()

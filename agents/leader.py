@@ -26,6 +26,7 @@ from poscon.shared.transport import Bus
 
 class LeaderAgent(AgentBase):
     role = "leader"
+    needs_sigma = False
 
     def __init__(self, sc: Scenario, bus: Bus, run_id: str, T: int, seed: int | None, deadline: float) -> None:
         super().__init__(bus, run_id, T, deadline)
@@ -45,7 +46,6 @@ class LeaderAgent(AgentBase):
         self.pub = self.bus.publisher(keys.leader(self.run_id))
 
     def _on_grant_locked(self) -> None:
-        self._forget_sigma(self.upto + 1)  # the leader needs no sigma
         while self.next <= self.upto:
             S = min(self.upto - self.next + 1, MAX_WINDOW)
             xs = np.empty((S, self.A0.shape[0]))

@@ -26,6 +26,7 @@ from .copositive import common_linear_copositive, describe_certificate, observer
 from .design import ModelCache, resolve_design
 from .errors import SolverError
 from .gains import Design
+from .graphs import Assumption2Structure
 from .lyapunov import assumption1, common_quadratic
 from .scenario import Graph, Scenario
 from .stepsize import MuBounds, contraction_factor, scenario_mu
@@ -125,21 +126,7 @@ def _fmt(M: np.ndarray, digits: int = 4) -> str:
                            separator=", ", max_line_width=10_000).replace("\n", "")
 
 
-@dataclass(frozen=True)
-class SparseAssumption2:
-    rooted_spanning_tree: bool
-    unreachable: tuple[int, ...]
-    bidirected: bool
-    one_way: tuple[tuple[int, int], ...]
-    strongly_connected: bool
-    components: int
-
-    @property
-    def holds(self) -> bool:
-        return self.rooted_spanning_tree and self.bidirected and self.strongly_connected
-
-
-def assumption2_sparse(g: Graph, ids: tuple[int, ...]) -> SparseAssumption2:
+def assumption2_sparse(g: Graph, ids: tuple[int, ...]) -> Assumption2Structure:
     """Assumption 2 for one graph with scipy.sparse.csgraph (graphs.assumption2 is dense in N)."""
     pos = {fid: r for r, fid in enumerate(ids)}
     N = len(ids)
@@ -158,7 +145,7 @@ def assumption2_sparse(g: Graph, ids: tuple[int, ...]) -> SparseAssumption2:
     seen = np.zeros(N + 1, bool)
     seen[reached] = True
     unreachable = tuple(ids[k] for k in range(N) if not seen[k])
-    return SparseAssumption2(rooted_spanning_tree=not unreachable, unreachable=unreachable,
+    return Assumption2Structure(rooted_spanning_tree=not unreachable, unreachable=unreachable,
                              bidirected=not one_way, one_way=one_way, strongly_connected=ncomp == 1 or N <= 1,
                              components=int(ucomp))
 

@@ -57,8 +57,9 @@ def possible_neighbours(sc: Scenario, fid: int) -> tuple[int, ...]:
 
 
 @dataclass(frozen=True)
-class Assumption2:
-    """Assumption 2 for one graph, with the evidence."""
+class Assumption2Structure:
+    """The combinatorial part of Assumption 2 for one graph, with the evidence (what the sparse
+    check in ``checks`` computes at any N)."""
 
     rooted_spanning_tree: bool
     unreachable: tuple[int, ...]
@@ -69,12 +70,18 @@ class Assumption2:
     strongly_connected: bool
     components: int
     """Number of connected components of the follower subgraph (as an undirected graph)."""
-    lambda_min: float
-    """lambda_min of (H + H^T)/2 (equal to H's when bidirected); > 0 iff H is positive definite."""
 
     @property
     def holds(self) -> bool:
         return self.rooted_spanning_tree and self.bidirected and self.strongly_connected
+
+
+@dataclass(frozen=True)
+class Assumption2(Assumption2Structure):
+    """Assumption 2 for one graph, with the evidence and the spectrum (dense in N: the oracle)."""
+
+    lambda_min: float
+    """lambda_min of (H + H^T)/2 (equal to H's when bidirected); > 0 iff H is positive definite."""
 
 
 def assumption2(g: Graph, ids: tuple[int, ...]) -> Assumption2:

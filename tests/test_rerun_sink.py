@@ -628,6 +628,14 @@ def poscon_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "poscon.coordinator.cli", *args]
 
 
+def assert_live_and_saved_match(live, out, sc, traj) -> None:
+    """What the live server received and the run's own run.rrd (verified) both equal the record."""
+    assert_matches(live, sc, traj)
+    v = verify(out / "run.rrd")
+    assert v.returncode == 0, v.stdout + v.stderr
+    assert_matches(read_recording(out / "run.rrd"), sc, traj)
+
+
 @pytest.mark.slow
 def test_poscon_clock_streams_live_and_saves(tmp_path):
     """The clock of a real distributed run (leader and 5 followers as processes over Zenoh on
@@ -663,10 +671,7 @@ def test_poscon_clock_streams_live_and_saves(tmp_path):
         sc, _, traj = read_run_dir(out)
         live = wait_for_rows(server_file, "followers/5/observer_error", traj.steps + 1,
                              time.monotonic() + SERVER_DEADLINE)
-    assert_matches(live, sc, traj)
-    v = verify(out / "run.rrd")
-    assert v.returncode == 0, v.stdout + v.stderr
-    assert_matches(read_recording(out / "run.rrd"), sc, traj)
+    assert_live_and_saved_match(live, out, sc, traj)
 
 
 @pytest.mark.slow
@@ -682,7 +687,4 @@ def test_poscon_run_streams_live_and_saves(tmp_path):
         sc, _, traj = read_run_dir(out)
         live = wait_for_rows(server_file, "followers/5/observer_error", traj.steps + 1,
                              time.monotonic() + SERVER_DEADLINE)
-    assert_matches(live, sc, traj)
-    v = verify(out / "run.rrd")
-    assert v.returncode == 0, v.stdout + v.stderr
-    assert_matches(read_recording(out / "run.rrd"), sc, traj)
+    assert_live_and_saved_match(live, out, sc, traj)
