@@ -38,16 +38,16 @@ from typing import Sequence
 
 import numpy as np
 
-from poscon.shared import laws
-from poscon.shared.cliargs import RuntimeOptions, add_runtime_args, runtime_options
-from poscon.shared.entry import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from poscon.shared.sim import laws
+from poscon.shared.cli.options import RuntimeOptions, add_runtime_args, runtime_options
+from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
-from poscon.shared.gains import Design, FollowerGains, read_design
-from poscon.shared.graphs import neighbours, possible_neighbours
-from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report, Shapes
-from poscon.shared.scenario import Scenario, initial_states, load_scenario
-from poscon.shared.transport import Bus, SignalStop, apply_sched, open_bus, quiet_gc
+from poscon.shared.model.gains import Design, FollowerGains, read_design
+from poscon.shared.model.graphs import neighbours, possible_neighbours
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report, Shapes
+from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
+from poscon.shared.transport.zenoh_bus import Bus, SignalStop, apply_sched, open_bus, quiet_gc
 
 _EMPTY: dict = {}
 
@@ -436,7 +436,7 @@ def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGa
     if design_path is not None:
         d: Design = read_design(design_path, sc)
     else:  # lazy: only a follower started without a design pays for the solvers
-        from poscon.shared.design import resolve_design
+        from poscon.shared.theory.design import resolve_design
         d = resolve_design(sc)
     return d.for_follower(fid), d.mu
 

@@ -14,14 +14,14 @@ from typing import Sequence
 import numpy as np
 
 from poscon.agents.follower import AgentBase, agent_parser, run_agent
-from poscon.shared import laws
-from poscon.shared.cliargs import runtime_options
+from poscon.shared.sim import laws
+from poscon.shared.cli.options import runtime_options
 from poscon.shared.errors import ScenarioError
-from poscon.shared.graphs import possible_neighbours
-from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import MAX_WINDOW, LeaderBlock, Shapes
-from poscon.shared.scenario import Scenario, initial_states, load_scenario
-from poscon.shared.transport import Bus
+from poscon.shared.model.graphs import possible_neighbours
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import MAX_WINDOW, LeaderBlock, Shapes
+from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
+from poscon.shared.transport.zenoh_bus import Bus
 
 
 class LeaderAgent(AgentBase):

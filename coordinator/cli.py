@@ -10,20 +10,20 @@ import importlib
 import sys
 from typing import Sequence
 
-from poscon.shared.entry import EXIT_INVALID, run_main
+from poscon.shared.cli.exits import EXIT_INVALID, run_main
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "check": ("poscon.coordinator.check_cmd", "check every hypothesis of the paper on a scenario"),
-    "design": ("poscon.coordinator.design_cmd", "compute certified gains (K1, K2, K3) and mu"),
-    "simulate": ("poscon.coordinator.simulate_cmd", "in-process reference simulation, writes a run record"),
-    "generate": ("poscon.coordinator.generate_cmd", "write a random scenario that satisfies every hypothesis"),
-    "montecarlo": ("poscon.coordinator.montecarlo", "many seeded runs over the initial-condition range"),
-    "reproduce": ("poscon.coordinator.reproduce", "reproduce the paper's Sections 4-5 and write REPORT.md"),
-    "run": ("poscon.coordinator.launcher", "distributed run: clock, leader and followers as processes"),
-    "clock": ("poscon.coordinator.clock", "the clock process of a distributed run"),
+    "check": ("poscon.coordinator.commands.check", "check every hypothesis of the paper on a scenario"),
+    "design": ("poscon.coordinator.commands.design", "compute certified gains (K1, K2, K3) and mu"),
+    "simulate": ("poscon.coordinator.commands.simulate", "in-process reference simulation, writes a run record"),
+    "generate": ("poscon.coordinator.commands.generate", "write a random scenario that satisfies every hypothesis"),
+    "montecarlo": ("poscon.coordinator.commands.montecarlo", "many seeded runs over the initial-condition range"),
+    "reproduce": ("poscon.coordinator.commands.reproduce", "reproduce the paper's Sections 4-5 and write REPORT.md"),
+    "run": ("poscon.coordinator.runtime.launcher", "distributed run: clock, leader and followers as processes"),
+    "clock": ("poscon.coordinator.runtime.clock", "the clock process of a distributed run"),
     "leader": ("poscon.agents.leader", "the leader process of a distributed run"),
     "follower": ("poscon.agents.follower", "one follower process of a distributed run"),
-    "replay": ("poscon.coordinator.replay", "stream a recorded run into Rerun"),
+    "replay": ("poscon.coordinator.viz.replay", "stream a recorded run into Rerun"),
 }
 
 

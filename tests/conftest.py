@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from poscon.shared.gains import Design, FollowerGains
-from poscon.shared.scenario import Scenario, load_scenario
+from poscon.shared.model.gains import Design, FollowerGains
+from poscon.shared.model.scenario import Scenario, load_scenario
 
 
 def regulator_lstsq(sc: Scenario, fid: int) -> tuple[np.ndarray, np.ndarray]:

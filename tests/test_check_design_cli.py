@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from poscon.coordinator.cli import main as cli
-from poscon.shared.gains import read_design
-from poscon.shared.scenario import load_scenario
+from poscon.shared.model.gains import read_design
+from poscon.shared.model.scenario import load_scenario
 
 POSCON = [str(Path(sys.executable).with_name("poscon"))]
 if not Path(POSCON[0]).exists():
@@ -46,7 +46,7 @@ def test_bad_file_exit_2_no_traceback(tmp_path):
 def load_scenario_text() -> str:
     from importlib import resources
 
-    return resources.files("poscon.shared.scenarios").joinpath("paper.toml").read_text(encoding="utf-8")
+    return resources.files("poscon.shared.model.builtin").joinpath("paper.toml").read_text(encoding="utf-8")
 
 
 def test_design_paper_fails_naming_follower_condition_number(tmp_path, capsys):

@@ -6,11 +6,11 @@ import json
 
 import pytest
 
-from poscon.shared.checks import assumption2_sparse, run_checks
-from poscon.shared.design import design_scenario
-from poscon.shared.generate import generate_scenario
-from poscon.shared.graphs import assumption2
-from poscon.shared.scenario import load_scenario
+from poscon.shared.theory.checks import assumption2_sparse, run_checks
+from poscon.shared.theory.design import design_scenario
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.graphs import assumption2
+from poscon.shared.model.scenario import load_scenario
 
 ID_SET = {
     "leader.nonnegative", "leader.assumption1", "follower.nonnegative", "follower.positively_stabilizable",

@@ -8,9 +8,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from poscon.shared.copositive import column_selection_test, common_linear_copositive, observer_modes
-from poscon.shared.scenario import load_scenario
-from poscon.shared.tolerances import COPOSITIVE_TOL, spectral_radius
+from poscon.shared.theory.copositive import column_selection_test, common_linear_copositive, observer_modes
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.theory.tolerances import COPOSITIVE_TOL, spectral_radius
 
 H1 = np.array([[2.0, -1.0], [-1.0, 1.0]])
 H2 = np.array([[1.0, -1.0], [-1.0, 2.0]])

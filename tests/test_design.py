@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.design import ModelCache, design_scenario, resolve_design, verify_gains
+from poscon.shared.theory.design import ModelCache, design_scenario, resolve_design, verify_gains
 from poscon.shared.errors import DesignError
-from poscon.shared.generate import generate_scenario
-from poscon.shared.scenario import Follower, load_scenario
-from poscon.shared.tolerances import REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.scenario import Follower, load_scenario
+from poscon.shared.theory.tolerances import REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
 
 
 def _all_verified(sc, d):

@@ -8,13 +8,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.checks import assumption2_sparse
-from poscon.shared.generate import VIOLATIONS, generate_scenario
-from poscon.shared.positive import best_spectral_radius
-from poscon.shared.regulator import solve_regulator
-from poscon.shared.scenario import dumps_scenario, loads_scenario
-from poscon.shared.stepsize import mu_bounds
-from poscon.shared.tolerances import spectral_radius
+from poscon.shared.theory.checks import assumption2_sparse
+from poscon.shared.theory.generate import VIOLATIONS, generate_scenario
+from poscon.shared.theory.positive import best_spectral_radius
+from poscon.shared.theory.regulator import solve_regulator
+from poscon.shared.model.scenario import dumps_scenario, loads_scenario
+from poscon.shared.theory.stepsize import mu_bounds
+from poscon.shared.theory.tolerances import spectral_radius
 
 
 def test_deterministic():

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared import laws
+from poscon.shared.sim import laws
 
 
 @settings(max_examples=40, deadline=None)

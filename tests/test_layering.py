@@ -11,17 +11,17 @@ import pytest
 
 import poscon.shared
 
-WIRE = {"poscon.shared.protocol.codec", "poscon.shared.transport"}  # may import msgpack / zenoh
+WIRE = {"poscon.shared.wire.codec", "poscon.shared.transport.zenoh_bus"}  # may import msgpack / zenoh
 NETWORK = ("zenoh", "msgpack", "rerun")
 SOLVERS = ("cvxpy", "scipy", "rerun")
-AGENT_SIDE = ["poscon.agents.follower", "poscon.agents.leader", "poscon.shared.scenario", "poscon.shared.graphs",
-              "poscon.shared.laws", "poscon.shared.gains", "poscon.shared.transport", "poscon.shared.cliargs",
-              "poscon.shared.protocol.keys", "poscon.shared.protocol.messages", "poscon.shared.protocol.codec"]
+AGENT_SIDE = ["poscon.agents.follower", "poscon.agents.leader", "poscon.shared.model.scenario", "poscon.shared.model.graphs",
+              "poscon.shared.sim.laws", "poscon.shared.model.gains", "poscon.shared.transport.zenoh_bus", "poscon.shared.cli.options",
+              "poscon.shared.wire.keys", "poscon.shared.wire.messages", "poscon.shared.wire.codec"]
 
 
 def shared_modules() -> list[str]:
     return sorted(m.name for m in pkgutil.walk_packages(poscon.shared.__path__, "poscon.shared.")
-                  if not m.name.startswith("poscon.shared.scenarios"))
+                  if not m.name.startswith("poscon.shared.model.builtin"))
 
 
 def imported_after(module: str) -> set[str]:

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from poscon.shared.lmi import algorithm1_gain, gain_from_q, lmi_t
-from poscon.shared.positive import best_spectral_radius
-from poscon.shared.tolerances import BISECT_TOL, LMI_MARGIN, SCHUR_MARGIN, is_nonneg, spectral_radius
+from poscon.shared.theory.lmi import algorithm1_gain, gain_from_q, lmi_t
+from poscon.shared.theory.positive import best_spectral_radius
+from poscon.shared.theory.tolerances import BISECT_TOL, LMI_MARGIN, SCHUR_MARGIN, is_nonneg, spectral_radius
 
 RHO_TOL = 10 * BISECT_TOL
 

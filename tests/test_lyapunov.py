@@ -7,12 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.generate import generate_scenario
-from poscon.shared.graphs import h_matrix
-from poscon.shared.lyapunov import assumption1, common_quadratic
-from poscon.shared.scenario import Leader, load_scenario
-from poscon.shared.stepsize import mu_bounds
-from poscon.shared.tolerances import LYAP_TOL
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.graphs import h_matrix
+from poscon.shared.theory.lyapunov import assumption1, common_quadratic
+from poscon.shared.model.scenario import Leader, load_scenario
+from poscon.shared.theory.stepsize import mu_bounds
+from poscon.shared.theory.tolerances import LYAP_TOL
 
 NORM_TOL = 1e-10
 """Agreement of the Kronecker-factored norm and the dense spectral norm."""

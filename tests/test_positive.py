@@ -8,8 +8,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from poscon.shared.positive import best_spectral_radius, gain_with_bound, nonpositive_is_wlog, snap_gain
-from poscon.shared.tolerances import BISECT_TOL, NONNEG_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
+from poscon.shared.theory.positive import best_spectral_radius, gain_with_bound, nonpositive_is_wlog, snap_gain
+from poscon.shared.theory.tolerances import BISECT_TOL, NONNEG_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
 
 RHO_TOL = 10 * BISECT_TOL
 """Agreement of two rho_best computations (each within BISECT_TOL of the infimum)."""

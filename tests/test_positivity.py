@@ -7,11 +7,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.design import resolve_design
-from poscon.shared.generate import generate_scenario
-from poscon.shared.record import lyapunov_values, summarize
-from poscon.shared.scenario import load_scenario
-from poscon.shared.simulator import simulate
+from poscon.shared.theory.design import resolve_design
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.record.trajectory import lyapunov_values, summarize
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.sim.simulator import simulate
 
 
 @settings(max_examples=15, deadline=None)

@@ -15,14 +15,14 @@ import pytest
 
 from poscon.agents.follower import FollowerAgent
 from poscon.agents.leader import LeaderAgent
-from poscon.coordinator.clock import Clock
+from poscon.coordinator.runtime.clock import Clock
 from poscon.shared.errors import ProtocolError
-from poscon.shared.generate import generate_scenario
-from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import MAX_WINDOW, Grant, ObserverState
-from poscon.shared.scenario import load_scenario
-from poscon.shared.simulator import simulate
-from poscon.shared.transport import MemoryBus, MemoryNetwork
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import MAX_WINDOW, Grant, ObserverState
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.sim.simulator import simulate
+from poscon.shared.transport.zenoh_bus import MemoryBus, MemoryNetwork
 from tests.conftest import hand_design
 
 EXACT = 1e-12

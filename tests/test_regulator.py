@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.generate import PAPER_A0, PAPER_C0, _model
-from poscon.shared.regulator import residual, solve_regulator
-from poscon.shared.scenario import load_scenario
-from poscon.shared.tolerances import REGULATOR_TOL
+from poscon.shared.theory.generate import PAPER_A0, PAPER_C0, _model
+from poscon.shared.theory.regulator import residual, solve_regulator
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.theory.tolerances import REGULATOR_TOL
 
 PAPER_X12 = np.array([[0.2939, 0.2456, 0.1952], [0.2873, 0.2486, 0.1823], [0.3531, 0.3772, 0.1524]])
 PAPER_U12 = np.array([[0.1011, 0.0078, 0.1439]])

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from poscon.coordinator import replay
-from poscon.coordinator.rerun_sink import RerunOptions, RerunSink
-from poscon.shared.record import load_trajectory, write_run_dir
+from poscon.coordinator.viz import replay
+from poscon.coordinator.viz.sink import RerunOptions, RerunSink
+from poscon.shared.record.trajectory import load_trajectory, write_run_dir
 
 from .conftest import hand_design
 from .test_rerun_sink import (SERVER_DEADLINE, assert_matches, feed, free_port, read_recording, rerun_server,
@@ -22,7 +22,7 @@ pytest.importorskip("rerun")
 
 @pytest.fixture(scope="module")
 def run_dir(paper, tmp_path_factory):
-    from poscon.shared.simulator import simulate
+    from poscon.shared.sim.simulator import simulate
 
     design = hand_design(paper, 0.3)
     traj = simulate(paper, design)

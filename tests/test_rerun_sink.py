@@ -26,11 +26,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from poscon.coordinator.rerun_sink import (LIVE_CLOSE_TIMEOUT, RerunOptions, RerunSink, add_rerun_args,
+from poscon.coordinator.viz.sink import (LIVE_CLOSE_TIMEOUT, RerunOptions, RerunSink, add_rerun_args,
                                            options_from_args, rerun_argv)
 from poscon.shared.errors import ScenarioError
-from poscon.shared.record import POSITIVITY_TOL, Trajectory
-from poscon.shared.scenario import Scenario
+from poscon.shared.record.trajectory import POSITIVITY_TOL, Trajectory
+from poscon.shared.model.scenario import Scenario
 
 from .conftest import hand_design
 
@@ -170,7 +170,7 @@ def verify(path: Path) -> subprocess.CompletedProcess:
 
 def feed(sink: RerunSink, traj: Trajectory, start: int = 0, stop: int | None = None) -> list[float]:
     """Call log_step for steps start..stop-1 of traj; returns each call's duration in seconds."""
-    from poscon.coordinator.replay import step_inputs
+    from poscon.coordinator.viz.replay import step_inputs
 
     inputs = step_inputs(traj)[start:stop]
     times = []
@@ -234,7 +234,7 @@ def assert_graph(rec: dict, sc: Scenario, traj: Trajectory) -> None:
 
 @pytest.fixture(scope="module")
 def run(paper: Scenario) -> tuple[Scenario, Any, Trajectory]:
-    from poscon.shared.simulator import simulate
+    from poscon.shared.sim.simulator import simulate
 
     design = hand_design(paper, 0.3)
     return paper, design, simulate(paper, design)
@@ -269,7 +269,7 @@ def test_live_stream_and_saved_file_hold_every_step(run, tmp_path):
 
 def test_killed_server_does_not_disturb_the_caller(run, tmp_path):
     sc, design, _ = run
-    from poscon.shared.simulator import simulate
+    from poscon.shared.sim.simulator import simulate
 
     traj = simulate(sc, design, steps=3000)
     half = 1500
@@ -318,9 +318,9 @@ def test_absent_viewer_does_not_hold_the_process_at_exit(tmp_path):
         "sys.path.insert(0, sys.argv[1])\n"
         "from tests.conftest import hand_design\n"
         "from tests.test_rerun_sink import feed\n"
-        "from poscon.coordinator.rerun_sink import RerunOptions, RerunSink\n"
-        "from poscon.shared.scenario import load_scenario\n"
-        "from poscon.shared.simulator import simulate\n"
+        "from poscon.coordinator.viz.sink import RerunOptions, RerunSink\n"
+        "from poscon.shared.model.scenario import load_scenario\n"
+        "from poscon.shared.sim.simulator import simulate\n"
         "sc = load_scenario('paper'); d = hand_design(sc, 0.3)\n"
         "s = RerunSink(RerunOptions(modes=('connect', 'save'), url=sys.argv[2], save_path=sys.argv[3]), sc, d, {})\n"
         "assert s.ready(30)\n"
@@ -338,7 +338,7 @@ def test_absent_viewer_does_not_hold_the_process_at_exit(tmp_path):
 
 
 def test_viewer_started_mid_run_gets_the_rest(run, tmp_path, monkeypatch):
-    from poscon.coordinator import rerun_sink
+    from poscon.coordinator.viz import sink as rerun_sink
 
     monkeypatch.setattr(rerun_sink, "ATTACH_PROBE_INTERVAL", 0.0)  # probe at every block
     sc, design, traj = run
@@ -367,7 +367,7 @@ def test_viewer_started_mid_run_gets_the_rest(run, tmp_path, monkeypatch):
 def test_dropped_links_are_drawn_apart_and_restored(run, tmp_path):
     sc, design, traj = run
     sink = RerunSink(RerunOptions(modes=("save",), save_path=tmp_path / "run.rrd"), sc, design, {})
-    inputs = __import__("poscon.coordinator.replay", fromlist=["step_inputs"]).step_inputs(traj)
+    inputs = __import__("poscon.coordinator.viz.replay", fromlist=["step_inputs"]).step_inputs(traj)
     for k, sigma, x0, d in inputs:
         if k == 25:
             sink.mark_link(25, 2, 3, "dropped")
@@ -446,7 +446,7 @@ def test_bad_steps_are_counted_not_raised(run, tmp_path):
 def test_a_slow_output_drops_and_counts_never_blocks(run, tmp_path, monkeypatch):
     """An output that cannot keep up (here: 50 ms per block) loses blocks, counted; the caller
     does not wait for it."""
-    from poscon.coordinator import rerun_sink
+    from poscon.coordinator.viz import sink as rerun_sink
 
     sc, design, traj = run
     real = rerun_sink._Channel._send_block
@@ -468,7 +468,7 @@ def test_a_slow_output_drops_and_counts_never_blocks(run, tmp_path, monkeypatch)
 
 def test_a_bad_graph_index_costs_only_its_graph_row(run, tmp_path, caplog):
     sc, design, traj = run
-    from poscon.coordinator.replay import step_inputs
+    from poscon.coordinator.viz.replay import step_inputs
 
     sink = RerunSink(RerunOptions(modes=("save",), save_path=tmp_path / "run.rrd", block_steps=50), sc, design, {})
     with caplog.at_level(logging.WARNING, logger="poscon.rerun"):
@@ -607,8 +607,8 @@ def test_flags_pass_on_unchanged(argv, tmp_path):
 def test_off_and_module_import_load_no_rerun():
     code = (
         "import sys, argparse\n"
-        "from poscon.coordinator.rerun_sink import RerunSink, add_rerun_args, options_from_args\n"
-        "from poscon.shared.scenario import load_scenario\n"
+        "from poscon.coordinator.viz.sink import RerunSink, add_rerun_args, options_from_args\n"
+        "from poscon.shared.model.scenario import load_scenario\n"
         "p = argparse.ArgumentParser(); add_rerun_args(p)\n"
         "o = options_from_args(p.parse_args(['--rerun', 'off']), None)\n"
         "s = RerunSink(o, load_scenario('paper'), None, {})\n"
@@ -640,9 +640,9 @@ def assert_live_and_saved_match(live, out, sc, traj) -> None:
 def test_poscon_clock_streams_live_and_saves(tmp_path):
     """The clock of a real distributed run (leader and 5 followers as processes over Zenoh on
     loopback) streams into a real server; live stream and run.rrd equal trajectory.npz."""
-    pytest.importorskip("poscon.coordinator.clock", reason="the clock is not present yet")
+    pytest.importorskip("poscon.coordinator.runtime.clock", reason="the clock is not present yet")
     pytest.importorskip("poscon.agents.follower", reason="the agents are not present yet")
-    from poscon.shared.record import read_run_dir
+    from poscon.shared.record.trajectory import read_run_dir
 
     out, port = tmp_path / "run", free_port()
     run_id = f"rerun{port}"
@@ -676,8 +676,8 @@ def test_poscon_clock_streams_live_and_saves(tmp_path):
 
 @pytest.mark.slow
 def test_poscon_run_streams_live_and_saves(tmp_path):
-    pytest.importorskip("poscon.coordinator.launcher", reason="poscon run (launcher) not present yet")
-    from poscon.shared.record import read_run_dir
+    pytest.importorskip("poscon.coordinator.runtime.launcher", reason="poscon run (launcher) not present yet")
+    from poscon.shared.record.trajectory import read_run_dir
 
     out = tmp_path / "run"
     with rerun_server(tmp_path) as (url, server_file, _):

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from poscon.shared.gains import read_design, write_design
-from poscon.shared.generate import generate_scenario
-from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import ObserverState
-from poscon.shared.record import load_trajectory
-from poscon.shared.scenario import dumps_scenario, load_scenario
-from poscon.shared.simulator import simulate
+from poscon.shared.model.gains import read_design, write_design
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import ObserverState
+from poscon.shared.record.trajectory import load_trajectory
+from poscon.shared.model.scenario import dumps_scenario, load_scenario
+from poscon.shared.sim.simulator import simulate
 from tests.conftest import hand_design
 
 pytestmark = pytest.mark.slow
@@ -262,8 +262,8 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
     the key of graph G1 (4 is a neighbour of followers 1 and 5 in G1 only), and garbage of every
     kind. The values equal the simulator's and each follower counts exactly what it was sent.
     Follower 1 also reports from inside its real process: no solver or viewer imported, RSS <= 60 MB."""
-    from poscon.shared.cliargs import RuntimeOptions
-    from poscon.shared.transport import open_bus
+    from poscon.shared.cli.options import RuntimeOptions
+    from poscon.shared.transport.zenoh_bus import open_bus
 
     sc = load_scenario("paper")
     T = 500
@@ -437,7 +437,7 @@ def test_two_runs_side_by_side_do_not_interfere(tmp_path):
 
 def batch_allowed() -> bool:
     """Whether this machine lets a process choose SCHED_BATCH (a sandbox may refuse the call)."""
-    from poscon.shared.transport import apply_sched
+    from poscon.shared.transport.zenoh_bus import apply_sched
 
     ok: list[bool] = []
     t = threading.Thread(target=lambda: ok.append(apply_sched("batch")))  # a throwaway thread
@@ -448,7 +448,7 @@ def batch_allowed() -> bool:
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_BATCH") or not batch_allowed(), reason="no SCHED_BATCH here")
 def test_apply_sched_sets_the_policy_of_the_calling_thread_and_its_children():
-    from poscon.shared.transport import apply_sched
+    from poscon.shared.transport.zenoh_bus import apply_sched
 
     seen: dict[str, int] = {}
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from poscon.shared.errors import ScenarioError
-from poscon.shared.generate import generate_scenario
-from poscon.shared.scenario import (builtin_names, dumps_scenario, load_scenario, loads_scenario,
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.scenario import (builtin_names, dumps_scenario, load_scenario, loads_scenario,
                                     switching_signal, initial_states)
 
 GOOD = """

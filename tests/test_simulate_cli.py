@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from poscon.coordinator.cli import main as cli
-from poscon.shared.record import load_trajectory, read_run_dir
-from poscon.shared.scenario import dumps_scenario, load_scenario
+from poscon.shared.record.trajectory import load_trajectory, read_run_dir
+from poscon.shared.model.scenario import dumps_scenario, load_scenario
 
 
 def poscon(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -84,9 +84,9 @@ def test_montecarlo_counts_negative_runs(tmp_path):
 
 
 def test_montecarlo_is_deterministic_and_parallel_equals_serial(tmp_path):
-    from poscon.coordinator.montecarlo import montecarlo
-    from poscon.shared.design import resolve_design
-    from poscon.shared.scenario import load_scenario
+    from poscon.coordinator.commands.montecarlo import montecarlo
+    from poscon.shared.theory.design import resolve_design
+    from poscon.shared.model.scenario import load_scenario
 
     sc = load_scenario("paper")
     d = resolve_design(sc)

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.graphs import adjacency, h_matrix
-from poscon.shared.record import load_trajectory, save_trajectory, summarize
-from poscon.shared.scenario import initial_states, parse_scenario, switching_signal
-from poscon.shared.simulator import run_stats, simulate
+from poscon.shared.model.graphs import adjacency, h_matrix
+from poscon.shared.record.trajectory import load_trajectory, save_trajectory, summarize
+from poscon.shared.model.scenario import initial_states, parse_scenario, switching_signal
+from poscon.shared.sim.simulator import run_stats, simulate
 
 from .conftest import hand_design
 
@@ -157,7 +157,7 @@ def test_summary_flags_negative_states(paper):
 
 def test_builder_rows_and_partial_records(paper):
     """The clock's builder, filled in blocks, gives the simulator's arrays; a partial record says so."""
-    from poscon.shared.record import TrajectoryBuilder
+    from poscon.shared.record.trajectory import TrajectoryBuilder
 
     design = hand_design(paper, 0.3)
     traj = simulate(paper, design, steps=30)

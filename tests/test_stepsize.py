@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.generate import generate_scenario
-from poscon.shared.graphs import h_matrix
-from poscon.shared.scenario import load_scenario
-from poscon.shared.stepsize import auto_mu, contraction_factor, graph_spectrum, h_sparse, mu_bounds
-from poscon.shared.tolerances import EIGSH_MIN_N
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.graphs import h_matrix
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.theory.stepsize import auto_mu, contraction_factor, graph_spectrum, h_sparse, mu_bounds
+from poscon.shared.theory.tolerances import EIGSH_MIN_N
 
 EIG_TOL = 1e-7
 """Agreement of eigsh and dense eigvalsh (EIG_REL_TOL 1e-8, relative)."""

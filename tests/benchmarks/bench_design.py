@@ -1,10 +1,10 @@
 """Benchmark: design + check of the paper example, design of N generated followers."""
 import sys, time
 t0 = time.perf_counter()
-from poscon.shared.checks import run_checks
-from poscon.shared.design import design_scenario, resolve_design
-from poscon.shared.generate import generate_scenario
-from poscon.shared.scenario import load_scenario
+from poscon.shared.theory.checks import run_checks
+from poscon.shared.theory.design import design_scenario, resolve_design
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.scenario import load_scenario
 t1 = time.perf_counter()
 sc = load_scenario("paper-repaired"); d = design_scenario(sc); r = run_checks(sc)
 t2 = time.perf_counter()

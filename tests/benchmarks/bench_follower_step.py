@@ -21,10 +21,10 @@ import time
 import numpy as np
 
 from poscon.agents.follower import FollowerAgent
-from poscon.shared.design import resolve_design
-from poscon.shared.protocol import codec, keys
-from poscon.shared.protocol.messages import Grant, LeaderBlock
-from poscon.shared.scenario import load_scenario, switching_signal
+from poscon.shared.theory.design import resolve_design
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import Grant, LeaderBlock
+from poscon.shared.model.scenario import load_scenario, switching_signal
 
 RUN_ID = "bench"
 WINDOW = 64

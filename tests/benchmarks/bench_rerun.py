@@ -29,15 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
-from poscon.coordinator.replay import step_inputs
-from poscon.coordinator.rerun_sink import RerunOptions, RerunSink
-from poscon.shared.scenario import load_scenario, switching_signal
-from poscon.shared.simulator import Stepper, simulate
+from poscon.coordinator.viz.replay import step_inputs
+from poscon.coordinator.viz.sink import RerunOptions, RerunSink
+from poscon.shared.model.scenario import load_scenario, switching_signal
+from poscon.shared.sim.simulator import Stepper, simulate
 
 
 def design_for(sc):
     try:
-        from poscon.shared.design import resolve_design
+        from poscon.shared.theory.design import resolve_design
 
         return resolve_design(sc)
     except ImportError:  # before shared/design.py exists: the scenario's published gains

@@ -41,8 +41,8 @@ HELICS = Path(os.environ.get("HELICS_BENCH", "/work/shared/bench/helics/run.sh")
 def scenario_for(n: int, tmp: Path) -> str:
     if n == 5:
         return "paper"
-    from poscon.shared.generate import generate_scenario
-    from poscon.shared.scenario import dumps_scenario
+    from poscon.shared.theory.generate import generate_scenario
+    from poscon.shared.model.scenario import dumps_scenario
 
     sc = generate_scenario(n, seed=1, extra_edges=0, dwell=20, steps=1000)
     path = tmp / f"bench-{n}.toml"

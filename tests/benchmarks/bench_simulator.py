@@ -12,10 +12,10 @@ import argparse
 import resource
 import time
 
-from poscon.shared.design import resolve_design
-from poscon.shared.generate import generate_scenario
-from poscon.shared.scenario import load_scenario
-from poscon.shared.simulator import run_stats, simulate
+from poscon.shared.theory.design import resolve_design
+from poscon.shared.theory.generate import generate_scenario
+from poscon.shared.model.scenario import load_scenario
+from poscon.shared.sim.simulator import run_stats, simulate
 
 
 def best_of(fn, reps: int) -> float:

@@ -1,0 +1,431 @@
+"""``poscon run [SCENARIO] [--out DIR] [--steps T] [--seed S] ...``: a whole distributed run on this machine.
+
+1. loads the scenario (default ``paper``), computes the design once (``resolve_design``) and writes
+   it to ``DIR/design.json``: every process reads its gains from there;
+2. starts the clock (listening on a fresh Unix socket in a private directory, ``--transport
+   unix``, the default on Linux, or on a free loopback port, ``--transport tcp``, retried on
+   another if that one is taken meanwhile), waits for it to listen, then the leader and every
+   follower, each a separate OS process (``subprocess``, never fork) in one process group, under
+   ``--sched`` (SCHED_BATCH by default);
+3. shows progress, waits for the end, prints the summary, exits with the clock's status.
+
+Topology (``--mode``, default ``auto``: peer up to 20 followers, router beyond): ``peer`` -- every process is a Zenoh peer listening on its own
+socket or free loopback port, all connect to the clock, gossip links them directly (peers do not relay since
+Zenoh 1.9); ``router`` -- the clock's session is a router and every agent a client of it.
+Each run has a unique run id (in every key and payload), so two runs side by side never mix.
+
+Nothing is left behind: Ctrl-C or SIGTERM of the launcher asks the clock to stop (it sends End and
+writes the partial record), then terminates and finally kills the process group, each step bounded
+by the deadline; the children also get SIGTERM if the launcher itself dies (PR_SET_PDEATHSIG).
+The socket directory is removed on every way out but SIGKILL of the launcher itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import secrets
+import selectors
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Sequence
+
+from poscon.shared.cli.options import DEFAULT_DEADLINE, RUN_ID_RE, add_sched_arg
+from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
+from poscon.shared.errors import RunError, ScenarioError
+from poscon.shared.wire.messages import MAX_WINDOW
+from poscon.shared.model.scenario import Scenario, load_scenario
+
+LISTEN_TIMEOUT = 30.0
+"""Seconds the clock may take to open its session and listen."""
+PORT_ATTEMPTS = 5
+AUTO_PEER_MAX = 20
+"""``--mode auto``: a peer mesh up to this many followers, a router beyond. Measured at N = 50 on 2
+cores (deploy/RUNTIME.md): the same steps/s, follower RSS 51 MB instead of 67 MB (one link per
+agent instead of N + 1), start-up 7 s instead of 9.5 s."""
+DEFAULT_TRANSPORT = "unix" if hasattr(socket, "AF_UNIX") and sys.platform.startswith("linux") else "tcp"
+"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, but a message
+costs about half the kernel time of loopback TCP (measured: deploy/RUNTIME.md)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunPlan:
+    """Everything a launch needs, validated."""
+
+    scenario_arg: str
+    """What the children load (an absolute file path, or a built-in name)."""
+    sc: Scenario
+    out: Path
+    run_id: str
+    steps: int
+    seed: int | None
+    window: int | None
+    rate: float | None
+    deadline: float
+    mode: str
+    rerun_argv: tuple[str, ...]
+    startup_timeout: float
+    quiet: bool
+    transport: str = DEFAULT_TRANSPORT
+    """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
+    sched: str = "batch"
+    """Scheduling policy of every child (``--sched``, ``transport.apply_sched``)."""
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec: keep it minimal
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except Exception:  # noqa: BLE001 -- not Linux: the process group still covers us
+        pass
+
+
+class Launch:
+    """The child processes of one run and their shutdown."""
+
+    def __init__(self, plan: RunPlan) -> None:
+        self.plan = plan
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.pgid: int | None = None
+        self.stop_signal: int | None = None
+        self.t0 = time.time()
+        self.py = [sys.executable, "-m", "poscon.coordinator.cli"]
+        self.sock_dir: Path | None = None
+        """Private directory of the run's Unix sockets (``--transport unix``), removed at the end."""
+
+    def _endpoint(self, name: str) -> str:
+        """A fresh listening endpoint for process ``name``."""
+        if self.plan.transport == "unix":
+            if self.sock_dir is None:
+                # a socket path has at most 107 bytes: a long TMPDIR falls back to /tmp
+                base = tempfile.gettempdir()
+                try:
+                    self.sock_dir = Path(tempfile.mkdtemp(prefix="poscon-", dir=base if len(base) <= 48 else "/tmp"))
+                except OSError as e:
+                    raise RunError(f"cannot create a directory for the run's Unix sockets ({e}); "
+                                   "use --transport tcp") from None
+            return f"unixsock-stream/{self.sock_dir / name}.sock"
+        return f"tcp/127.0.0.1:{_free_port()}"
+
+    def cleanup(self) -> None:
+        if self.sock_dir is not None:
+            shutil.rmtree(self.sock_dir, ignore_errors=True)
+
+    # -- start ---------------------------------------------------------------------------------
+
+    def _spawn(self, name: str, argv: list[str], stdout: int | IO = subprocess.DEVNULL) -> subprocess.Popen:
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        p = subprocess.Popen(self.py + argv, stdout=stdout, stdin=subprocess.DEVNULL, env=env,
+                             process_group=0 if self.pgid is None else self.pgid, preexec_fn=_pdeathsig,
+                             close_fds=True)
+        if self.pgid is None:
+            self.pgid = p.pid
+        self.procs[name] = p
+        return p
+
+    def _common(self) -> list[str]:
+        pl = self.plan
+        out = ["--steps", str(pl.steps), "--run-id", pl.run_id, "--deadline", repr(pl.deadline), "--sched", pl.sched]
+        if pl.seed is not None:
+            out += ["--seed", str(pl.seed)]
+        return out
+
+    def start_clock(self) -> str:
+        """Start the clock on a free port; returns the endpoint agents connect to."""
+        pl = self.plan
+        for attempt in range(PORT_ATTEMPTS):
+            ep = self._endpoint(f"clock{attempt}")
+            argv = ["clock", pl.scenario_arg, "--design", str(pl.out / "design.json"), "--out", str(pl.out),
+                    "--listen", ep, "--mode", "router" if pl.mode == "router" else "peer", "--progress",
+                    "--startup-timeout", repr(pl.startup_timeout), *self._common(), *pl.rerun_argv]
+            if pl.window is not None:
+                argv += ["--window", str(pl.window)]
+            if pl.rate is not None:
+                argv += ["--rate", repr(pl.rate)]
+            if self.pgid is not None:  # a previous attempt failed: start a fresh group
+                self.pgid = None
+            clock = self._spawn("clock", argv, stdout=subprocess.PIPE)
+            line = self._read_line(clock, LISTEN_TIMEOUT)
+            if line is not None and line.startswith("listening"):
+                return ep
+            clock.wait(timeout=5)
+            if self.stop_signal is not None:
+                raise KeyboardInterrupt
+            if clock.returncode == EXIT_INVALID:  # it said why on stderr; another port changes nothing
+                raise ScenarioError("poscon clock", "refused its arguments (see its message above)")
+        raise RunError(f"the clock could not listen on a free loopback port ({PORT_ATTEMPTS} attempts)",
+                       agent="clock", step=-1)
+
+    def _read_line(self, p: subprocess.Popen, timeout: float) -> str | None:
+        sel = selectors.DefaultSelector()
+        sel.register(p.stdout, selectors.EVENT_READ)
+        try:
+            end = time.monotonic() + timeout
+            while time.monotonic() < end and self.stop_signal is None:
+                if sel.select(timeout=0.1):
+                    raw = p.stdout.readline()
+                    return raw.decode(errors="replace").strip() if raw else None
+                if p.poll() is not None:
+                    return None
+            return None
+        finally:
+            sel.close()
+
+    def start_agents(self, endpoint: str) -> None:
+        pl = self.plan
+        net = ["--connect", endpoint, "--mode", "client" if pl.mode == "router" else "peer"]
+
+        def listen(name: str) -> list[str]:
+            # a peer must listen where the others reach it (no relaying since Zenoh 1.9); with
+            # tcp the agent picks a free port itself, a socket path is chosen here
+            return ["--listen", self._endpoint(name)] if pl.mode != "router" and pl.transport == "unix" else []
+
+        self._spawn("leader", ["leader", pl.scenario_arg, *self._common(), *net, *listen("leader")])
+        design = str(pl.out / "design.json")
+        for f in pl.sc.followers:
+            self._spawn(f"follower {f.id}", ["follower", pl.scenario_arg, "--id", str(f.id), "--design", design,
+                                             *self._common(), *net, *listen(f"follower{f.id}")])
+
+    # -- run -----------------------------------------------------------------------------------
+
+    def watch(self) -> int:
+        """Follow the clock's progress until it exits; returns its exit code."""
+        clock = self.procs["clock"]
+        pl = self.plan
+        sel = selectors.DefaultSelector()
+        sel.register(clock.stdout, selectors.EVENT_READ)
+        agent_died_at: float | None = None
+        tty = sys.stderr.isatty()
+        last_shown = -1.0
+        try:
+            while True:
+                if self.stop_signal is not None:
+                    return self._interrupt()
+                for _ in sel.select(timeout=0.2):
+                    raw = clock.stdout.readline()
+                    if not raw:
+                        sel.unregister(clock.stdout)
+                        break
+                    line = raw.decode(errors="replace").strip()
+                    if line.startswith("progress ") and not pl.quiet:
+                        k, T = (int(v) for v in line.split()[1:3])
+                        now = time.monotonic()
+                        if tty:
+                            print(f"\rstep {k}/{T}", end="", file=sys.stderr, flush=True)
+                        elif now - last_shown > 2.0 or k == T:
+                            print(f"step {k}/{T}", file=sys.stderr, flush=True)
+                            last_shown = now
+                if clock.poll() is not None:
+                    if tty and not pl.quiet:
+                        print(file=sys.stderr)
+                    return clock.returncode
+                if agent_died_at is None and any(p.poll() not in (None, 0) for n, p in self.procs.items()
+                                                 if n != "clock"):
+                    agent_died_at = time.monotonic()
+                # The clock notices a dead agent (liveliness) and ends the run; if it does not
+                # within the deadline, end it ourselves.
+                if agent_died_at is not None and time.monotonic() - agent_died_at > pl.deadline + 3.0:
+                    print("poscon run: an agent died and the clock did not end the run; stopping",
+                          file=sys.stderr)
+                    self.stop_all()
+                    return EXIT_FAILED
+        finally:
+            sel.close()
+
+    def _interrupt(self) -> int:
+        clock = self.procs.get("clock")
+        if clock is not None and clock.poll() is None:
+            try:
+                clock.send_signal(signal.SIGTERM)  # the clock sends End and writes the partial record
+            except ProcessLookupError:
+                pass
+            try:
+                clock.wait(timeout=self.plan.deadline + 3.0)
+            except subprocess.TimeoutExpired:
+                pass
+        self.stop_all()
+        return EXIT_INTERRUPTED
+
+    def stop_all(self, grace: float | None = None) -> None:
+        """Wait for the children (bounded), then SIGTERM the group, then SIGKILL it. Reaps all."""
+        self._wait_all(self.plan.deadline + 2.0 if grace is None else grace)
+        for sig, wait in ((signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
+            if all(p.poll() is not None for p in self.procs.values()):
+                break
+            self._killpg(sig)
+            self._wait_all(wait)
+        self._killpg(signal.SIGKILL)  # anything that slipped out of our Popen objects but not the group
+
+    def _wait_all(self, seconds: float) -> None:
+        """Reap every child that exits within ``seconds`` in all (one deadline, not one each)."""
+        end = time.monotonic() + seconds
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+    def _killpg(self, sig: int) -> None:
+        if self.pgid is None:
+            return
+        try:
+            os.killpg(self.pgid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+# -- command line --------------------------------------------------------------------------------
+
+
+def run_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="poscon run", description="Run a scenario distributed: clock, leader and "
+                                "every follower as separate processes on this machine (Zenoh on loopback).")
+    p.add_argument("scenario", nargs="?", default="paper", help="scenario file or built-in name (default: paper)")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default: runs/<scenario>-<run id>)")
+    p.add_argument("--steps", type=int, default=None, help="T (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the initial states (default: the scenario's)")
+    p.add_argument("--window", type=int, default=None, help="grant window W (1 = strict lock-step; default: the clock's)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ", help="pace the steps in real time (implies W = 1)")
+    p.add_argument("--deadline", type=float, default=DEFAULT_DEADLINE, metavar="S",
+                   help=f"seconds a step may take before the run fails (default {DEFAULT_DEADLINE:g})")
+    p.add_argument("--mode", choices=("auto", "peer", "router"), default="auto",
+                   help="peer: a mesh of peers; router: the clock routes, agents are clients; auto (default): "
+                        f"peer up to {AUTO_PEER_MAX} followers, router beyond")
+    p.add_argument("--transport", choices=("unix", "tcp"), default=DEFAULT_TRANSPORT,
+                   help="how the local processes talk: unix (Unix-domain sockets, the default on Linux) "
+                        "or tcp (loopback ports)")
+    add_sched_arg(p)
+    p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
+    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
+                   help="seconds to wait for every agent to be present (default 60)")
+    p.add_argument("--quiet", action="store_true", help="no progress, only the summary")
+    try:
+        from poscon.coordinator.viz.sink import add_rerun_args
+        add_rerun_args(p)
+    except ImportError:
+        p.add_argument("--rerun", action="append", default=None)
+    return p
+
+
+def _rerun_argv(args: argparse.Namespace, out: Path) -> tuple[str, ...]:
+    """The --rerun flags to pass on to the clock (``rerun_sink.rerun_argv``, the inverse of its
+    parser), validated here first: a bad combination is exit 2 before any process starts."""
+    try:
+        from poscon.coordinator.viz.sink import options_from_args, rerun_argv
+    except ImportError:  # the stand-in parser above: plain mode words
+        return tuple(w for mode in getattr(args, "rerun", None) or [] for w in ("--rerun", mode))
+    options_from_args(args, out)
+    return tuple(rerun_argv(args))
+
+
+def plan_from_args(args: argparse.Namespace) -> RunPlan:
+    sc = load_scenario(args.scenario)
+    path = Path(args.scenario)
+    scenario_arg = str(path.resolve()) if path.is_file() else args.scenario
+    run_id = args.run_id or new_run_id()
+    if not RUN_ID_RE.match(run_id):
+        raise ScenarioError("--run-id", f"must match {RUN_ID_RE.pattern}, found {run_id!r}")
+    steps = sc.steps if args.steps is None else args.steps
+    if steps < 1:
+        raise ScenarioError("--steps", f"must be >= 1, found {steps}")
+    if args.window is not None and not 1 <= args.window <= MAX_WINDOW:
+        raise ScenarioError("--window", f"must be in 1..{MAX_WINDOW}, found {args.window}")
+    if args.rate is not None and not args.rate > 0:
+        raise ScenarioError("--rate", f"must be a positive number of steps per second, found {args.rate}")
+    if not 0 < args.deadline <= 3600:
+        raise ScenarioError("--deadline", f"must be in (0, 3600], found {args.deadline}")
+    out = args.out if args.out is not None else Path("runs") / f"{sc.name}-{run_id}"
+    mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
+    return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), run_id=run_id, steps=steps, seed=args.seed,
+                   window=args.window, rate=args.rate, deadline=float(args.deadline), mode=mode,
+                   rerun_argv=_rerun_argv(args, out), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
+                   transport=args.transport, sched=args.sched)
+
+
+def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
+    try:
+        s = json.loads((plan.out / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        print(f"poscon run: no summary written (exit {rc}); run directory {plan.out}", file=sys.stderr)
+        return
+    rt = s.get("runtime", {})
+    step0 = rt.get("step0_wall_time")
+    lines = [f"run {plan.run_id}: {plan.sc.name}, {plan.sc.N} followers, {s.get('status', '?')}, "
+             f"steps 0..{rt.get('last_complete_step')} of {plan.steps}"]
+    if rt.get("steps_per_s"):
+        lines.append(f"  speed     {rt['steps_per_s']:.0f} steps/s (window {rt.get('window')}, {rt.get('mode')} mode)")
+    if step0:
+        lines.append(f"  startup   {step0 - t0:.2f} s from launch to step 0")
+    d = (s.get("dropped") or {}).get("total") or {}
+    lines.append("  dropped   " + (", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"))
+    if "error" in s:
+        lines.append(f"  error     {s['error']['message']}")
+    if "followers" in s:  # the same table as `poscon simulate`
+        from poscon.shared.record.trajectory import format_summary
+
+        lines += ["", format_summary(s)]
+    lines.append(f"\nrun record: {plan.out}")
+    print("\n".join(lines))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    t0 = time.time()
+    args = run_parser().parse_args(argv)
+    plan = plan_from_args(args)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    from poscon.shared.theory.design import resolve_design  # coordinator side only: scipy lives here
+    from poscon.shared.model.gains import write_design
+    write_design(resolve_design(plan.sc), plan.out / "design.json")
+
+    launch = Launch(plan)
+    launch.t0 = t0
+    old = {}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        launch.stop_signal = signum
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        old[s] = signal.signal(s, on_signal)
+    rc = EXIT_FAILED
+    try:
+        endpoint = launch.start_clock()
+        launch.start_agents(endpoint)
+        rc = launch.watch()
+        launch.stop_all()
+    except KeyboardInterrupt:
+        rc = EXIT_INTERRUPTED
+    finally:
+        if any(p.poll() is None for p in launch.procs.values()):
+            launch.stop_all(grace=0.0 if launch.stop_signal is not None else None)
+        launch.cleanup()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if launch.stop_signal is not None:
+        rc = EXIT_INTERRUPTED
+    print_summary(plan, t0, rc)
+    if rc not in (EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID):
+        rc = EXIT_FAILED
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

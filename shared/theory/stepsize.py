@@ -1,0 +1,128 @@
+"""The observer step size mu: the paper's bound, the exact bounds, and the automatic choice.
+
+The distributed observer's error system is w~(k+1) = ((I_N - mu H_sigma(k)) (x) A0) w~(k).
+
+* paper_bound: Lemma 2 asks 0 < mu < 1/(N+1) (sufficient for the next item, since (H_p)_ii <= N).
+* nonnegativity_bound: I - mu H_p >= 0 entry-wise for every p iff mu <= 1 / max_p max_i (H_p)_ii
+  (off-diagonal entries are mu a_ij >= 0 whatever mu is): exact, non-strict.
+* convergence_bound: for symmetric positive definite H_p (Assumption 2), max_i |1 - mu lambda_i(H_p)|
+  < 1 for every p iff 0 < mu < 2 / lambda_bar, lambda_bar = max_p lambda_max(H_p).
+* auto: argmin over mu in (0, nonnegativity_bound] of max_{p,i} |1 - mu lambda_i(H_p)|. The objective
+  is max(|1 - mu lambda_lo|, |1 - mu lambda_hi|) with lambda_lo = min_p lambda_min(H_p), lambda_hi =
+  lambda_bar; it decreases up to 2 / (lambda_lo + lambda_hi) and increases after, so the answer is
+  min(2 / (lambda_lo + lambda_hi), nonnegativity_bound).
+
+H_p is built sparse, and for N >= EIGSH_MIN_N its extreme eigenvalues come from scipy.sparse eigsh
+(which="SA" for lambda_min, shift-invert as the fallback), so N = 10^4 takes well under a second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from poscon.shared.model.scenario import Graph, Scenario
+from poscon.shared.theory.tolerances import EIG_REL_TOL, EIGSH_MIN_N
+
+
+def h_sparse(g: Graph, ids: tuple[int, ...]) -> sp.csr_matrix:
+    """H_p = L_p + diag(a_i0) as a sparse (N, N) matrix, rows in ``ids`` order (as graphs.h_matrix)."""
+    pos = {fid: r for r, fid in enumerate(ids)}
+    N = len(ids)
+    if g.arcs:
+        s = np.fromiter((pos[a] for a, _ in g.arcs), dtype=np.int64, count=len(g.arcs))
+        r = np.fromiter((pos[b] for _, b in g.arcs), dtype=np.int64, count=len(g.arcs))
+    else:
+        s = r = np.zeros(0, dtype=np.int64)
+    adj = sp.csr_matrix((np.ones(len(s)), (r, s)), shape=(N, N))
+    b = np.zeros(N)
+    for fid in g.leader:
+        b[pos[fid]] = 1.0
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return (sp.diags(deg + b) - adj).tocsr()
+
+
+@dataclass(frozen=True)
+class GraphSpectrum:
+    name: str
+    lambda_min: float
+    """Smallest eigenvalue of the symmetric part of H_p."""
+    lambda_max: float
+    max_diag: float
+    """max_i (H_p)_ii = max in-degree (+1 with the leader)."""
+    symmetric: bool
+
+
+def graph_spectrum(g: Graph, ids: tuple[int, ...]) -> GraphSpectrum:
+    H = h_sparse(g, ids)
+    sym = (H - H.T).count_nonzero() == 0
+    Hs = H if sym else (H + H.T) * 0.5
+    N = H.shape[0]
+    if N < EIGSH_MIN_N:
+        ev = np.linalg.eigvalsh(Hs.toarray())
+        lo, hi = float(ev[0]), float(ev[-1])
+    else:
+        from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
+
+        hi = float(eigsh(Hs, k=1, which="LA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
+        try:
+            lo = float(eigsh(Hs, k=1, which="SA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
+        except ArpackNoConvergence:
+            # shift-invert just below 0: H_p is positive semidefinite (bidirected), so the eigenvalue
+            # nearest the shift is lambda_min; H - sigma I is positive definite, and a symmetric
+            # ordering keeps the LU fill small
+            sigma = -1e-3 * max(hi, 1.0)
+            lu = splu((Hs - sigma * sp.identity(N)).tocsc(), permc_spec="MMD_AT_PLUS_A")
+            op = LinearOperator(Hs.shape, matvec=lu.solve, dtype=float)
+            lo = float(eigsh(Hs, k=1, sigma=sigma, which="LM", OPinv=op, tol=EIG_REL_TOL,
+                             return_eigenvectors=False)[0])
+    return GraphSpectrum(name=g.name, lambda_min=lo, lambda_max=hi, max_diag=float(H.diagonal().max()),
+                         symmetric=bool(sym))
+
+
+@dataclass(frozen=True)
+class MuBounds:
+    paper_bound: float
+    """1 / (N + 1): the Lemma's condition is 0 < mu < paper_bound (strict)."""
+    nonnegativity_bound: float
+    """1 / max_p max_i (H_p)_ii: I - mu H_p >= 0 for all p iff mu <= this (non-strict)."""
+    convergence_bound: float
+    """2 / lambda_bar: max |1 - mu lambda_i| < 1 iff mu < this (strict), when lambda_min > 0."""
+    lambda_min: float
+    """min_p lambda_min(H_p) (the paper's lambda underbar)."""
+    lambda_max: float
+    """max_p lambda_max(H_p) (the paper's lambda bar)."""
+    auto: float
+    """The automatic mu: min(2 / (lambda_min + lambda_max), nonnegativity_bound)."""
+    spectra: tuple[GraphSpectrum, ...]
+
+
+def contraction_factor(mu: float, lam_lo: float, lam_hi: float) -> float:
+    """max over lambda in {lam_lo, lam_hi} of |1 - mu lambda| (= the max over all eigenvalues)."""
+    return max(abs(1.0 - mu * lam_lo), abs(1.0 - mu * lam_hi))
+
+
+def mu_bounds(sc: Scenario) -> MuBounds:
+    """Every bound on mu for the scenario's graphs; see the module docstring."""
+    spectra = tuple(graph_spectrum(g, sc.ids) for g in sc.graphs)
+    lam_lo = min(s.lambda_min for s in spectra)
+    lam_hi = max(s.lambda_max for s in spectra)
+    nb = 1.0 / max(s.max_diag for s in spectra) if max(s.max_diag for s in spectra) > 0 else np.inf
+    conv = 2.0 / lam_hi if lam_hi > 0 else np.inf
+    opt = 2.0 / (lam_lo + lam_hi) if lam_lo + lam_hi > 0 else nb
+    return MuBounds(paper_bound=1.0 / (sc.N + 1), nonnegativity_bound=nb, convergence_bound=conv,
+                    lambda_min=lam_lo, lambda_max=lam_hi, auto=float(min(opt, nb)), spectra=spectra)
+
+
+def auto_mu(sc: Scenario) -> float:
+    """The mu with the smallest guaranteed contraction factor among those keeping I - mu H_p >= 0."""
+    return mu_bounds(sc).auto
+
+
+def scenario_mu(sc: Scenario, bounds: MuBounds | None = None) -> float:
+    """The scenario's mu, or the automatic one for ``mu = "auto"``."""
+    if sc.mu == "auto":
+        return (bounds or mu_bounds(sc)).auto
+    return float(sc.mu)

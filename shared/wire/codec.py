@@ -1,0 +1,275 @@
+"""Encode and decode wire messages. The only module that calls msgpack.
+
+A payload is a msgpack array ``[VERSION, TAG, run_id, ...fields]``; vectors travel as ``bin``
+holding little-endian float64 (exact: no decimal round trip). Decoding is strict and bounded:
+
+- the payload size is checked before unpacking (``MAX_PAYLOAD``), and msgpack's own length
+  limits reject long strings, bins, arrays and maps inside it;
+- the array length and every field's type are exact (``True`` is not an int, a float is not an int);
+- vector lengths equal the scenario's (``Shapes``), and every entry is finite;
+- step numbers are in [0, MAX_STEPS], agent ids in [0, 2**31).
+
+Every failure is a ``ProtocolError`` whose ``reason`` is one of ``messages.DROP_REASONS``
+("malformed", "non_finite", "version", "foreign_run", "wrong_sender").
+"""
+
+from __future__ import annotations
+
+from math import isfinite as _isfinite
+
+import msgpack
+import numpy as np
+
+from poscon.shared.errors import ProtocolError
+from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
+                       RecordBlock, Report, Shapes, Tag)
+
+MAX_PAYLOAD = 1 << 20
+"""Largest payload accepted, bytes (above any real message: a 256-step record block of a
+follower with 64 states, a 64-state leader and 8 inputs and outputs is 460 kB)."""
+MAX_STR = 512
+MAX_ITEMS = 4 * MAX_WINDOW
+MAX_VEC = 4096
+"""Largest vector length, entries."""
+
+_F8 = np.dtype("<f8")
+_UNPACK = dict(raw=False, use_list=True, strict_map_key=True, max_str_len=MAX_STR,
+               max_bin_len=8 * MAX_VEC * MAX_WINDOW, max_array_len=MAX_ITEMS, max_map_len=64,
+               max_ext_len=0)
+
+
+def _vec(a: np.ndarray | None) -> bytes | None:
+    if a is None:
+        return None
+    return np.ascontiguousarray(a, dtype=_F8).tobytes()
+
+
+def encode_observer_state(run_id: str, sender: int, step: int, w: np.ndarray) -> bytes:
+    """``encode(ObserverState(run_id, sender, step, w))``, the same bytes, without building the
+    record: the one message a follower sends every step. ``w`` (n0,) float64."""
+    try:
+        return msgpack.packb([VERSION, Tag.OBSERVER_STATE, run_id, sender, step, _vec(w)], use_bin_type=True)
+    except (OverflowError, TypeError, ValueError) as e:
+        raise ProtocolError("malformed", f"cannot encode ObserverState: {e}") from None
+
+
+def encode(msg: object) -> bytes:
+    """The payload of ``msg`` (any record of ``messages``)."""
+    if isinstance(msg, ObserverState):
+        body = [VERSION, Tag.OBSERVER_STATE, msg.run_id, msg.sender, msg.step, _vec(msg.w)]
+    elif isinstance(msg, RecordBlock):
+        body = [VERSION, Tag.RECORD_BLOCK, msg.run_id, msg.sender, msg.first, _vec(msg.rows)]
+    elif isinstance(msg, LeaderBlock):
+        body = [VERSION, Tag.LEADER_BLOCK, msg.run_id, msg.first, _vec(msg.x0), _vec(msg.y0)]
+    elif isinstance(msg, Grant):
+        body = [VERSION, Tag.GRANT, msg.run_id, msg.upto, msg.first, list(msg.sigma), msg.window]
+    elif isinstance(msg, End):
+        body = [VERSION, Tag.END, msg.run_id, msg.ok, msg.step, msg.agent, msg.message]
+    elif isinstance(msg, Ready):
+        body = [VERSION, Tag.READY, msg.run_id, msg.sender, msg.pid]
+    elif isinstance(msg, Report):
+        body = [VERSION, Tag.REPORT, msg.run_id, msg.sender, msg.last_step, dict(msg.dropped)]
+    else:
+        raise TypeError(f"not a wire message: {type(msg).__name__}")
+    try:
+        return msgpack.packb(body, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError) as e:  # ints >= 2**64 raise OverflowError
+        raise ProtocolError("malformed", f"cannot encode {type(msg).__name__}: {e}") from None
+
+
+# -- decoding ----------------------------------------------------------------------------------
+
+
+def _bad(detail: str) -> ProtocolError:
+    return ProtocolError("malformed", detail)
+
+
+def _unpack(buf: bytes, tag: int, length: int, run_id: str | None) -> list:
+    if len(buf) > MAX_PAYLOAD:
+        raise _bad(f"payload of {len(buf)} bytes exceeds {MAX_PAYLOAD}")
+    try:
+        body = msgpack.unpackb(buf, **_UNPACK)
+    except Exception as e:  # msgpack raises many types (ExtraData, ValueError, FormatError, ...)
+        raise _bad(f"not msgpack: {type(e).__name__}") from None
+    if not isinstance(body, list) or len(body) < 3:
+        raise _bad("not a poscon record")
+    if body[0] != VERSION or type(body[0]) is not int:
+        raise ProtocolError("version", f"protocol version {body[0]!r}, expected {VERSION}")
+    if body[1] != tag or type(body[1]) is not int:
+        raise _bad(f"record type {body[1]!r}, expected {tag}")
+    if len(body) != length:
+        raise _bad(f"record of {len(body)} fields, expected {length}")
+    if type(body[2]) is not str:
+        raise _bad("run id is not a string")
+    if run_id is not None and body[2] != run_id:
+        raise ProtocolError("foreign_run", f"run {body[2]!r}, expected {run_id!r}")
+    return body
+
+
+def _int(v: object, what: str, lo: int, hi: int) -> int:
+    if type(v) is not int or not lo <= v <= hi:
+        raise _bad(f"{what} {v!r} is not an int in [{lo}, {hi}]")
+    return v
+
+
+def _floats(v: object, what: str, n: int) -> np.ndarray:
+    """Exactly n finite float64 from a bin field (read-only view on the payload copy)."""
+    if type(v) is not bytes:
+        raise _bad(f"{what} is not binary")
+    if len(v) != 8 * n:
+        raise _bad(f"{what} holds {len(v)} bytes, expected {8 * n} ({n} float64)")
+    a = np.frombuffer(v, dtype=_F8)
+    if not _all_finite(a):
+        raise ProtocolError("non_finite", f"{what} has a non-finite entry")
+    return a
+
+
+def _sender(v: object, sender: int | None, lo: int = 1) -> int:
+    fid = _int(v, "sender", lo, 2**31 - 1)
+    if sender is not None and fid != sender:
+        raise ProtocolError("wrong_sender", f"payload sender {fid} on the key of agent {sender}")
+    return fid
+
+
+_SMALL_PAYLOAD = 256
+"""Observer states up to this size take the hot path of ``decode_observer_w`` (one is ~45 bytes)."""
+
+_SMALL = 32
+"""Up to this many entries, the finiteness check runs in Python: 4x faster than numpy on 3-vectors."""
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    if a.size <= _SMALL:
+        return all(map(_isfinite, a.tolist()))
+    return bool(np.isfinite(a).all())
+
+
+def decode_observer_w(buf: bytes, shapes: Shapes, run_id: str, sender: int) -> tuple[int, np.ndarray]:
+    """(step, w) of an ObserverState, w as a read-only (1, n0) row: the follower's hot path.
+
+    The same checks as ``decode_observer_state`` (one pass for a well-formed payload; anything
+    else raises the same ``ProtocolError``), without building the record.
+    """
+    if len(buf) <= _SMALL_PAYLOAD:
+        try:
+            # msgpack's default limits derive from len(buf); whatever ours would reject in so few
+            # bytes (a long map, an ext) fails the exact type checks below and goes the general way.
+            b = msgpack.unpackb(buf)
+        except Exception:  # noqa: BLE001 -- the general path names the reason
+            b = None
+        if (type(b) is list and len(b) == 6 and b[0] == VERSION and type(b[0]) is int
+                and b[1] == Tag.OBSERVER_STATE and type(b[1]) is int and b[2] == run_id
+                and type(b[2]) is str and b[3] == sender and type(b[3]) is int and b[3] in shapes.followers
+                and type(b[4]) is int and 0 <= b[4] <= MAX_STEPS
+                and type(b[5]) is bytes and len(b[5]) == 8 * shapes.n0):
+            w = np.frombuffer(b[5], dtype=_F8)
+            if _all_finite(w):
+                return b[4], w.reshape(1, shapes.n0)
+    m = decode_observer_state(buf, shapes, run_id, sender)
+    return m.step, m.w.reshape(1, shapes.n0)
+
+
+def decode_observer_state(buf: bytes, shapes: Shapes, run_id: str | None = None,
+                          sender: int | None = None) -> ObserverState:
+    """An ObserverState; ``sender`` (from the key) must match the payload's.
+
+    The hot path of a run (one per neighbour per step): a well-formed payload is checked in one
+    pass; anything else goes through the general checks below for the exact reason.
+    """
+    if len(buf) <= MAX_PAYLOAD:
+        try:
+            b = msgpack.unpackb(buf, **_UNPACK)
+        except Exception:  # noqa: BLE001 -- the general path names the reason
+            b = None
+        if (type(b) is list and len(b) == 6 and b[0] == VERSION and type(b[0]) is int
+                and b[1] == Tag.OBSERVER_STATE and type(b[1]) is int and type(b[2]) is str
+                and (run_id is None or b[2] == run_id) and type(b[3]) is int
+                and (sender is None or b[3] == sender) and b[3] in shapes.followers
+                and type(b[4]) is int and 0 <= b[4] <= MAX_STEPS
+                and type(b[5]) is bytes and len(b[5]) == 8 * shapes.n0):
+            w = np.frombuffer(b[5], dtype=_F8)
+            if _all_finite(w):
+                return ObserverState(run_id=b[2], sender=b[3], step=b[4], w=w)
+    b = _unpack(buf, Tag.OBSERVER_STATE, 6, run_id)
+    fid = _sender(b[3], sender)
+    if fid not in shapes.followers:
+        raise _bad(f"unknown follower {fid}")
+    return ObserverState(run_id=b[2], sender=fid, step=_int(b[4], "step", 0, MAX_STEPS),
+                         w=_floats(b[5], "w", shapes.n0))
+
+
+def decode_record_block(buf: bytes, shapes: Shapes, run_id: str | None = None,
+                        sender: int | None = None) -> RecordBlock:
+    """A RecordBlock of 1..MAX_WINDOW rows of exactly ``shapes.row_width(sender)`` entries."""
+    b = _unpack(buf, Tag.RECORD_BLOCK, 6, run_id)
+    fid = _sender(b[3], sender)
+    if fid not in shapes.followers:
+        raise _bad(f"unknown follower {fid}")
+    first = _int(b[4], "first", 0, MAX_STEPS)
+    width = shapes.row_width(fid)
+    if type(b[5]) is not bytes:
+        raise _bad("rows are not binary")
+    S, rem = divmod(len(b[5]), 8 * width)
+    if rem or not 1 <= S <= MAX_WINDOW:
+        raise _bad(f"rows hold {len(b[5])} bytes: not 1..{MAX_WINDOW} rows of {width} float64")
+    rows = _floats(b[5], "rows", S * width).reshape(S, width)
+    return RecordBlock(run_id=b[2], sender=fid, first=first, rows=rows)
+
+
+def decode_leader_block(buf: bytes, shapes: Shapes, run_id: str | None = None) -> LeaderBlock:
+    b = _unpack(buf, Tag.LEADER_BLOCK, 6, run_id)
+    first = _int(b[3], "first", 0, MAX_STEPS)
+    if type(b[4]) is not bytes or type(b[5]) is not bytes:
+        raise _bad("x0 / y0 are not binary")
+    S, rem = divmod(len(b[4]), 8 * shapes.n0)
+    if rem or not 1 <= S <= MAX_WINDOW:
+        raise _bad(f"x0 holds {len(b[4])} bytes: not 1..{MAX_WINDOW} steps of {shapes.n0} float64")
+    x0 = _floats(b[4], "x0", S * shapes.n0).reshape(S, shapes.n0)
+    y0 = _floats(b[5], "y0", S * shapes.q).reshape(S, shapes.q)
+    return LeaderBlock(run_id=b[2], first=first, x0=x0, y0=y0)
+
+
+def decode_grant(buf: bytes, run_id: str | None = None, n_graphs: int | None = None) -> Grant:
+    b = _unpack(buf, Tag.GRANT, 7, run_id)
+    upto = _int(b[3], "upto", 0, MAX_STEPS)
+    first = _int(b[4], "first", 0, MAX_STEPS)
+    if type(b[5]) is not list or len(b[5]) > MAX_WINDOW + 1:
+        raise _bad("sigma is not a list of at most MAX_WINDOW + 1 graph indices")
+    hi = (n_graphs - 1) if n_graphs is not None else 2**31 - 1
+    sigma = tuple(_int(p, "sigma entry", 0, hi) for p in b[5])
+    window = _int(b[6], "window", 1, MAX_WINDOW)
+    if first + len(sigma) - 1 > upto:
+        raise _bad(f"sigma runs to step {first + len(sigma) - 1}, beyond upto {upto}")
+    return Grant(run_id=b[2], upto=upto, first=first, sigma=sigma, window=window)
+
+
+def decode_end(buf: bytes, run_id: str | None = None) -> End:
+    b = _unpack(buf, Tag.END, 7, run_id)
+    if type(b[3]) is not bool:
+        raise _bad("ok is not a boolean")
+    step = _int(b[4], "step", -1, MAX_STEPS)
+    if b[5] is not None and type(b[5]) is not str:
+        raise _bad("agent is not a string")
+    if type(b[6]) is not str:
+        raise _bad("message is not a string")
+    return End(run_id=b[2], ok=b[3], step=step, agent=b[5], message=b[6])
+
+
+def decode_ready(buf: bytes, run_id: str | None = None, sender: int | None = None) -> Ready:
+    b = _unpack(buf, Tag.READY, 5, run_id)
+    fid = _sender(b[3], sender, 0)
+    return Ready(run_id=b[2], sender=fid, pid=_int(b[4], "pid", 0, 2**31 - 1))
+
+
+def decode_report(buf: bytes, run_id: str | None = None, sender: int | None = None) -> Report:
+    b = _unpack(buf, Tag.REPORT, 6, run_id)
+    fid = _sender(b[3], sender, 0)
+    last = _int(b[4], "last_step", -1, MAX_STEPS)
+    if type(b[5]) is not dict:
+        raise _bad("dropped is not a map")
+    dropped = {}
+    for k, v in b[5].items():
+        if type(k) is not str or len(k) > 32:
+            raise _bad("dropped has a bad reason key")
+        dropped[k] = _int(v, f"dropped[{k}]", 0, 2**62)
+    return Report(run_id=b[2], sender=fid, last_step=last, dropped=dropped)

@@ -1,0 +1,142 @@
+"""Every Zenoh key expression poscon uses, built by typed functions. Nothing else writes keys.
+
+Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v1`` = protocol
+version)::
+
+    poscon/v1/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
+                                 step k with sigma(k) = P (w_I(k) only)
+    poscon/v1/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
+    poscon/v1/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
+    poscon/v1/R/ctl/grant        clock -> all: Grant (steps allowed, sigma of each step)
+    poscon/v1/R/ctl/end          clock -> all: End (run done or aborted)
+    poscon/v1/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
+    poscon/v1/R/report/I         agent -> clock: Report (drop counts, at the end)
+    poscon/v1/R/alive/clock      liveliness token of the clock
+    poscon/v1/R/alive/agent/I    liveliness token of agent I (one per agent per run)
+
+The run id is in every key, so two runs on one network never deliver to each other. Wildcards
+(``*``, ``**``) appear only in the ``*_sub`` functions, i.e. only in subscriptions. Room for later
+issues: faults (``ctl/...`` can carry more record types; a dropped link is a missing (I, P)
+subscription), security (an ACL grants agent I write on ``obs/I/*``, ``record/I``, ``ready/I``,
+``report/I`` and nothing else), scale (keys are per agent and per graph: no fan-out to strangers).
+"""
+
+from __future__ import annotations
+
+from poscon.shared.cli.options import RUN_ID_RE
+from poscon.shared.errors import ProtocolError
+
+ROOT = "poscon/v1"
+LEADER_ID = 0
+
+
+def _run(run_id: str) -> str:
+    if not RUN_ID_RE.match(run_id):
+        raise ProtocolError("bad_key", f"run id {run_id!r} does not match {RUN_ID_RE.pattern}")
+    return f"{ROOT}/{run_id}"
+
+
+def _agent(agent: int) -> str:
+    if isinstance(agent, bool) or not isinstance(agent, int) or agent < 0 or agent >= 2**31:
+        raise ProtocolError("bad_key", f"agent id {agent!r} is not an int in [0, 2**31)")
+    return str(agent)
+
+
+def observer(run_id: str, agent: int, graph: int) -> str:
+    """Where follower ``agent`` publishes w(k) for the steps k with sigma(k) = ``graph``.
+
+    A follower subscribes only to (j, P) with j a neighbour in graph P, so Zenoh delivers it
+    the states of the current neighbours and nothing else (it still checks every message).
+    """
+    return f"{_run(run_id)}/obs/{_agent(agent)}/{_agent(graph)}"
+
+
+def leader(run_id: str) -> str:
+    """Where the leader publishes its LeaderBlocks."""
+    return f"{_run(run_id)}/leader"
+
+
+def record(run_id: str, agent: int) -> str:
+    """Where follower ``agent`` sends its RecordBlocks to the clock."""
+    return f"{_run(run_id)}/record/{_agent(agent)}"
+
+
+def grant(run_id: str) -> str:
+    return f"{_run(run_id)}/ctl/grant"
+
+
+def end(run_id: str) -> str:
+    return f"{_run(run_id)}/ctl/end"
+
+
+def ready(run_id: str, agent: int) -> str:
+    return f"{_run(run_id)}/ready/{_agent(agent)}"
+
+
+def report(run_id: str, agent: int) -> str:
+    return f"{_run(run_id)}/report/{_agent(agent)}"
+
+
+def alive_clock(run_id: str) -> str:
+    return f"{_run(run_id)}/alive/clock"
+
+
+def alive_agent(run_id: str, agent: int) -> str:
+    return f"{_run(run_id)}/alive/agent/{_agent(agent)}"
+
+
+# -- subscriptions (the only place wildcards appear) -------------------------------------------
+
+
+def alive_sub(run_id: str) -> str:
+    """Every liveliness token of the run (clock and agents)."""
+    return f"{_run(run_id)}/alive/**"
+
+
+def ready_sub(run_id: str) -> str:
+    return f"{_run(run_id)}/ready/*"
+
+
+def report_sub(run_id: str) -> str:
+    return f"{_run(run_id)}/report/*"
+
+
+def ctl_sub(run_id: str) -> str:
+    """Grant and End (what every agent listens to from the clock)."""
+    return f"{_run(run_id)}/ctl/*"
+
+
+def observer_all_sub(run_id: str) -> str:
+    """Every observer key of the run (for tests and tools that watch the exchange)."""
+    return f"{_run(run_id)}/obs/*/*"
+
+
+# -- parsing (keys that arrive on wildcard subscriptions) --------------------------------------
+
+
+def parse_alive(run_id: str, key: str) -> int | None:
+    """The agent id of a liveliness key, ``None`` for the clock; ``ProtocolError`` if foreign."""
+    base = f"{_run(run_id)}/alive/"
+    if not key.startswith(base):
+        raise ProtocolError("foreign_run", f"liveliness key {key!r} is not of run {run_id}")
+    rest = key[len(base):]
+    if rest == "clock":
+        return None
+    return _parse_tail(rest, "agent/", key)
+
+
+def parse_agent_key(run_id: str, kind: str, key: str) -> int:
+    """The agent id of ``poscon/v1/R/<kind>/I``."""
+    base = f"{_run(run_id)}/"
+    if not key.startswith(base):
+        raise ProtocolError("foreign_run", f"key {key!r} is not of run {run_id}")
+    return _parse_tail(key[len(base):], f"{kind}/", key)
+
+
+def _parse_tail(rest: str, prefix: str, key: str) -> int:
+    if not rest.startswith(prefix):
+        raise ProtocolError("bad_key", f"unexpected key {key!r}")
+    tail = rest[len(prefix):]
+    if not tail.isdigit() or len(tail) > 10 or (len(tail) > 1 and tail[0] == "0"):
+        raise ProtocolError("bad_key", f"unexpected key {key!r}")
+    return int(tail)

@@ -1,0 +1,194 @@
+"""The wire messages of a distributed run: frozen, versioned, typed records.
+
+Every message carries the protocol ``VERSION`` (checked by the codec) and the run id; every
+per-agent message carries its sender, which must equal the agent id in its key. Vectors are
+float64 arrays of exact, scenario-determined lengths (the codec checks them against a
+``Shapes`` record). Who sends what, on which key (see ``keys``):
+
+    follower -> nbrs ObserverState                  obs/I/P      one per step (w_i(k) only)
+    follower -> clock RecordBlock                   record/I     every few steps, and when idle
+    leader -> all    LeaderBlock                    leader       one per grant
+    clock  -> agents Grant                          ctl/grant    every W/2 completed steps
+    clock  -> agents End                            ctl/end      once
+    agent  -> clock  Ready                          ready/I      once, at start-up
+    agent  -> clock  Report                         report/I     once, after End
+
+Room for later issues: a new record type takes a new ``TAG``; a changed layout bumps ``VERSION``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+VERSION = 1
+"""Protocol version: the first element of every payload."""
+
+MAX_WINDOW = 256
+"""Upper bound on any grant window and leader block length (steps)."""
+MAX_STEPS = 10**9
+"""Upper bound on any step number on the wire."""
+
+
+class Tag:
+    """Record type codes (second element of every payload)."""
+
+    OBSERVER_STATE = 1
+    LEADER_BLOCK = 2
+    GRANT = 3
+    END = 4
+    READY = 5
+    REPORT = 6
+    RECORD_BLOCK = 7
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ObserverState:
+    """w_i(k), what follower i's neighbours need from it at step k (sent on the key of graph
+    sigma(k), to the neighbours of that graph only)."""
+
+    run_id: str
+    sender: int
+    """Follower id, >= 1; equals the id in the key."""
+    step: int
+    """k."""
+    w: np.ndarray
+    """(n0,) distributed-observer state w_i(k)."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RecordBlock:
+    """Follower ``sender``'s signals of steps first .. first+S-1, for the run record.
+
+    ``rows[s]`` = [w(n0) | x(n_i) | eta(n_i), output feedback only | y(q) | u(m_i)] of step first+s
+    (``Shapes.row_width``); all of it known before step k's exchange, so the follower sends rows
+    in blocks to the clock without delaying its neighbours.
+    """
+
+    run_id: str
+    sender: int
+    first: int
+    rows: np.ndarray
+    """(S, width), 1 <= S <= MAX_WINDOW."""
+
+    @property
+    def steps(self) -> range:
+        return range(self.first, self.first + self.rows.shape[0])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LeaderBlock:
+    """The leader's x0 and y0 for steps first .. first+S-1 (the leader needs no inputs, so it
+    publishes every granted step at once)."""
+
+    run_id: str
+    first: int
+    x0: np.ndarray
+    """(S, n0), 1 <= S <= MAX_WINDOW."""
+    y0: np.ndarray
+    """(S, q)."""
+
+    @property
+    def steps(self) -> range:
+        return range(self.first, self.first + self.x0.shape[0])
+
+
+@dataclass(frozen=True, slots=True)
+class Grant:
+    """Agents may publish their state of every step <= ``upto``.
+
+    ``sigma[j]`` is sigma(first + j), the graph index used from step first+j to first+j+1; the
+    clock repeats every step not yet complete, so a late or restarted agent catches up from any
+    one grant. ``first + len(sigma) - 1 <= upto``; steps below ``first`` are complete.
+    """
+
+    run_id: str
+    upto: int
+    first: int
+    sigma: tuple[int, ...]
+    window: int
+    """W: the clock never grants more than W steps beyond the last complete one (1 = lock-step)."""
+
+
+@dataclass(frozen=True, slots=True)
+class End:
+    """The run is over: ``ok`` after the last step, else aborted at ``step`` because of ``agent``."""
+
+    run_id: str
+    ok: bool
+    step: int
+    """Last complete step (-1: none)."""
+    agent: str | None
+    """Who the failure concerns, e.g. "follower 3", or None."""
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class Ready:
+    """Agent ``sender`` has declared every subscriber and sees every agent it exchanges with."""
+
+    run_id: str
+    sender: int
+    pid: int
+
+
+@dataclass(frozen=True, slots=True)
+class Report:
+    """What agent ``sender`` dropped, per reason, and the last step it computed."""
+
+    run_id: str
+    sender: int
+    last_step: int
+    dropped: dict[str, int] = field(default_factory=dict)
+
+
+Message = ObserverState | RecordBlock | LeaderBlock | Grant | End | Ready | Report
+
+
+@dataclass(frozen=True)
+class Shapes:
+    """The exact vector lengths of one run, from the scenario (what the codec checks against)."""
+
+    n0: int
+    q: int
+    output_feedback: bool
+    followers: dict[int, tuple[int, int]]
+    """id -> (n_i, m_i)."""
+
+    def row_width(self, fid: int) -> int:
+        """Entries of one RecordBlock row of follower ``fid``: n0 + n (+ n) + q + m."""
+        n, m = self.followers[fid]
+        return self.n0 + n * (2 if self.output_feedback else 1) + self.q + m
+
+    def row_slices(self, fid: int) -> tuple[slice, slice, slice | None, slice, slice]:
+        """Where w, x, eta (None under state feedback), y, u sit in a row of follower ``fid``."""
+        n, m = self.followers[fid]
+        o = self.n0
+        w, x = slice(0, o), slice(o, o + n)
+        o += n
+        eta = None
+        if self.output_feedback:
+            eta = slice(o, o + n)
+            o += n
+        y = slice(o, o + self.q)
+        o += self.q
+        return w, x, eta, y, slice(o, o + m)
+
+    @staticmethod
+    def of(sc) -> "Shapes":  # sc: poscon.shared.model.scenario.Scenario (not imported: keep this pure)
+        return Shapes(n0=sc.leader.n, q=sc.leader.q, output_feedback=sc.controller == "output",
+                      followers={f.id: (f.n, f.m) for f in sc.followers})
+
+
+# Reasons a message is dropped (the counter keys of summary.json "dropped").
+DROP_REASONS = (
+    "foreign_run",    # run id in the payload is not this run's
+    "wrong_sender",   # sender field differs from the id in the key
+    "wrong_step",     # a step already passed, or beyond what any grant can allow
+    "duplicate",      # a second message for a (sender, step) already held
+    "not_neighbour",  # the sender is not a neighbour in the graph of that step (or sent for another graph)
+    "malformed",      # not a valid record (type, schema, length, size)
+    "non_finite",     # NaN or infinity in a vector
+    "version",        # another protocol version
+)
