@@ -43,9 +43,10 @@ from poscon.shared.cli.options import RuntimeOptions, add_runtime_args, runtime_
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.gains import Design, FollowerGains, read_design
-from poscon.shared.model.graphs import neighbours, possible_neighbours
+from poscon.shared.model.graphs import neighbours, out_neighbours, possible_neighbours
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report, Shapes
+from poscon.shared.record.rows import Shapes
+from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report
 from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
 from poscon.shared.transport.zenoh_bus import Bus, SignalStop, apply_sched, open_bus, quiet_gc
 
@@ -231,7 +232,7 @@ class FollowerAgent(AgentBase):
         """Inbox entries step k needs when sigma(k) = p."""
         self.hears_leader = tuple(keys.LEADER_ID in nb for nb in self.nbrs)
         self.possible = possible_neighbours(sc, fid)
-        self.outs = tuple(frozenset(i for i in sc.ids if fid in neighbours(g, i)) for g in sc.graphs)
+        self.outs = tuple(out_neighbours(g, fid) for g in sc.graphs)
         """Who listens to us in each graph."""
         self.peers = frozenset(self.possible) | frozenset().union(*self.outs)
         _, xs = initial_states(sc, seed)
@@ -360,6 +361,11 @@ class FollowerAgent(AgentBase):
                 pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, self.w[0]))
             self.sent = k
 
+    def _send_next(self, w_next: np.ndarray) -> None:
+        """``on_w`` of the step k -> k+1: w(k+1) to the listeners of graph sigma(k+1)."""
+        self.w = w_next
+        self._send_w(self.k + 1)
+
     def _emit(self, k: int) -> None:
         """w(k) out first; then y(k), u(k) (``laws.follower_emit``) and the record row of step k."""
         self._send_w(k)
@@ -367,9 +373,9 @@ class FollowerAgent(AgentBase):
         if self.nrec == 0:
             self.rec_first = k
         n = self.nrec
-        # the row [w | x | eta (output feedback) | y | u] (Shapes.row_slices), in one copy
-        np.concatenate((self.w, self.x, self.eta, out.y, out.u) if self.of else (self.w, self.x, out.y, out.u),
-                       axis=1, out=self.rows[n:n + 1])
+        # the row of step k in the one record layout (``record.rows``), in one copy
+        np.concatenate(self.shapes.row_parts(self.w, self.x, self.eta, out.y, out.u), axis=1,
+                       out=self.rows[n:n + 1])
         self.nrec = n + 1
         if self.nrec == MAX_WINDOW:
             self._flush()
@@ -377,9 +383,8 @@ class FollowerAgent(AgentBase):
         self.last_step = k
 
     def _advance(self, k: int, p: int, nb: tuple[int, ...], box: dict, lead: np.ndarray | None) -> None:
-        """State k -> k+1, the same ``laws`` calls as the simulator's ``Stepper.advance`` (G = 1):
-        consensus term, distributed observer, then plant and local observer. w(k+1) is sent as
-        soon as it exists, before the plant update (independent computations: same bits)."""
+        """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1).
+        w(k+1) is sent as soon as it exists, before the plant update (``on_w``)."""
         for (j, q) in box:
             if q != p or j not in nb:
                 self._drop("not_neighbour")  # arrived before sigma(k) was known
@@ -391,12 +396,9 @@ class FollowerAgent(AgentBase):
             wv = laws.consensus_term(self.w, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
         else:
             wv = np.zeros_like(self.w)
-        w_prev = self.w
-        self.w = laws.distributed_observer_step(self.A0, self.mu, w_prev, wv)
-        if k + 1 <= self.upto:
-            self._send_w(k + 1)
-        out = self.out
-        self.x, self.eta = laws.plant_step(self.fb, self.of, self.x, self.eta, out.u, out.y)
+        send = self._send_next if k + 1 <= self.upto else None
+        self.x, self.eta, self.w = laws.follower_advance(self.fb, self.of, self.A0, self.mu, self.x, self.eta,
+                                                         self.w, self.out, wv, on_w=send)
         self.k = k + 1
         self.published = False
 

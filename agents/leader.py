@@ -19,7 +19,8 @@ from poscon.shared.cli.options import runtime_options
 from poscon.shared.errors import ScenarioError
 from poscon.shared.model.graphs import possible_neighbours
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_WINDOW, LeaderBlock, Shapes
+from poscon.shared.record.rows import Shapes
+from poscon.shared.wire.messages import MAX_WINDOW, LeaderBlock
 from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
 from poscon.shared.transport.zenoh_bus import Bus
 

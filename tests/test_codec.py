@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from poscon.shared.errors import ProtocolError
 from poscon.shared.wire import codec
 from poscon.shared.wire.messages import (MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
-                                             RecordBlock, Report, Shapes, Tag)
+                                             RecordBlock, Report, Tag)
+from poscon.shared.record.rows import Shapes
 
 SH = Shapes(n0=3, q=1, output_feedback=True, followers={1: (3, 1), 2: (2, 1), 5: (1, 2)})
 RID = "run-1"

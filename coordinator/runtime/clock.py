@@ -39,7 +39,8 @@ from poscon.shared.cli.exits import EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.gains import Design, read_design
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Grant, Shapes
+from poscon.shared.record.rows import Shapes
+from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Grant
 from poscon.shared.record.trajectory import TrajectoryBuilder, write_run_dir
 from poscon.shared.model.scenario import Scenario, load_scenario, switching_signal
 from poscon.shared.transport.zenoh_bus import Bus, SignalStop, apply_sched, open_bus, quiet_gc

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Sequence
 
-from poscon.shared.cli.options import DEFAULT_DEADLINE, RUN_ID_RE, add_sched_arg
+from poscon.shared.cli.options import DEFAULT_DEADLINE, add_sched_arg
+from poscon.shared.wire.keys import RUN_ID_RE
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.wire.messages import MAX_WINDOW

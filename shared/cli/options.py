@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from poscon.shared.errors import ScenarioError
+from poscon.shared.wire.keys import RUN_ID_RE
 
 MODES = ("peer", "client", "router")
 SCHED_POLICIES = ("batch", "normal")
-RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 DEFAULT_DEADLINE = 2.0
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
 

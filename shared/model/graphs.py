@@ -51,6 +51,11 @@ def neighbour_lists(g: Graph, ids: tuple[int, ...]) -> dict[int, tuple[int, ...]
     return {i: ((0,) if i in lead else ()) + tuple(sorted(heard[i])) for i in ids}
 
 
+def out_neighbours(g: Graph, fid: int) -> frozenset[int]:
+    """The followers that receive from follower ``fid`` in ``g`` (who listens to its w)."""
+    return frozenset(r for s, r in g.arcs if s == fid)
+
+
 def possible_neighbours(sc: Scenario, fid: int) -> tuple[int, ...]:
     """Every agent ``fid`` may receive from in any graph (what a follower subscribes to)."""
     return tuple(sorted({j for g in sc.graphs for j in neighbours(g, fid)}))

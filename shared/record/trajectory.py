@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from poscon.shared.errors import ScenarioError
+from poscon.shared.record import derived
+from poscon.shared.record.rows import Shapes
 from poscon.shared.model.gains import Design, read_design, write_design
 from poscon.shared.model.scenario import Scenario, dumps_scenario, load_scenario
 
@@ -114,6 +116,25 @@ def load_trajectory(path: str | Path) -> Trajectory:
             f.eta is not None for f in followers.values()) else "state")
         return Trajectory(k=z["k"], sigma=z["sigma"], x0=z["x0"], y0=z["y0"], followers=followers,
                           graph_names=names, controller=controller)
+
+
+def trajectory_from_rows(shapes: Shapes, C0: np.ndarray, sigma: np.ndarray, x0: np.ndarray,
+                         rows: dict[int, np.ndarray], graph_names: tuple[str, ...]) -> Trajectory:
+    """A Trajectory of steps 0..K cut out of recorded rows (``record.rows`` layout).
+
+    sigma (K,), x0 (K+1, n0), rows[fid] (K+1, width): row k of follower fid is its step k; the u
+    entries of row K are not used (step K has no input in this record). Arrays are copied."""
+    K = len(x0) - 1
+    y0 = derived.leader_output(np.asarray(C0, dtype=float), x0)
+    fol = {}
+    for fid in sorted(rows):
+        p = shapes.split(fid, rows[fid])
+        fol[fid] = FollowerTrace(x=p.x.copy(), w=p.w.copy(), y=squeeze1(p.y.copy()),
+                                 e=squeeze1(derived.tracking_error(p.y, y0)), u=squeeze1(p.u[:K].copy()),
+                                 eta=None if p.eta is None else p.eta.copy())
+    return Trajectory(k=np.arange(K + 1), sigma=np.array(sigma[:K], dtype=np.int64), x0=np.array(x0),
+                      y0=squeeze1(y0), followers=fol, graph_names=tuple(graph_names),
+                      controller="output" if shapes.output_feedback else "state")
 
 
 class TrajectoryBuilder:

@@ -3,7 +3,7 @@
 Every function works on a *batch* of G followers of equal sizes (leading axis G); an agent process
 calls them with G = 1. ``np.matvec`` on stacked arrays computes each slice with the same kernel
 whatever G is, so a distributed run reproduces the simulator to the last bit (tested in
-``tests/test_laws.py``; the exactness tests allow 1e-12).
+``tests/test_laws.py``; the exactness tests compare with exact equality).
 
 Shapes: n_i = n, leader n0, inputs m, outputs q. Step k -> k+1 for follower i:
 
@@ -25,7 +25,7 @@ they turn it into nan instead).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -155,9 +155,17 @@ def follower_emit(fb: FollowerBatch, output_feedback: bool, x: np.ndarray, eta: 
 
 
 def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, mu: float,
-                     x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut,
-                     wv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(x, eta, w) at k+1 from the state at k, what it emitted, and the consensus term w_v(k)."""
-    x_next, eta_next = plant_step(fb, output_feedback, x, eta, out.u, out.y)
+                     x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut, wv: np.ndarray,
+                     on_w: Callable[[np.ndarray], None] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step k -> k+1 of G followers: (x, eta, w) at k+1 from the state at k, what it emitted
+    (``follower_emit``) and the consensus term w_v(k) (``consensus_term``). The simulator calls it
+    per group of followers, an agent process with G = 1: the same composition, so the same bits.
+
+    w(k+1) is computed first and handed to ``on_w`` (an agent sends it to its neighbours before it
+    updates its plant: the two computations are independent, so the order changes no bit)."""
     w_next = distributed_observer_step(A0, mu, w, wv)
+    if on_w is not None:
+        on_w(w_next)
+    x_next, eta_next = plant_step(fb, output_feedback, x, eta, out.u, out.y)
     return x_next, eta_next, w_next

@@ -108,10 +108,13 @@ class Stepper:
         # np.take: several times faster than fancy indexing for row gathers
         slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
         wv = laws.consensus_term(self.w.take(t.perm, axis=0), slots).take(t.inverse, axis=0)
+        w_next = np.empty_like(self.w)
         for gi, g in enumerate(self.groups):
-            self.x[gi], self.eta[gi] = laws.plant_step(g.fb, self.output_feedback, self.x[gi], self.eta[gi],
-                                                       self.u[gi], self.y[gi])
-        self.w = laws.distributed_observer_step(self.A0, self.mu, self.w, wv)
+            # the agents' step (laws.follower_advance), one group of equal shapes at a time
+            self.x[gi], self.eta[gi], w_next[g.rows] = laws.follower_advance(
+                g.fb, self.output_feedback, self.A0, self.mu, self.x[gi], self.eta[gi], self.w[g.rows],
+                laws.StepOut(self.y[gi], self.u[gi]), wv[g.rows])
+        self.w = w_next
         self.x0 = laws.leader_step(self.A0, self.x0)
 
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from poscon.shared.errors import ProtocolError
 from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
-                       RecordBlock, Report, Shapes, Tag)
+                       RecordBlock, Report, Tag)
+from poscon.shared.record.rows import Shapes
 
 MAX_PAYLOAD = 1 << 20
 """Largest payload accepted, bytes (above any real message: a 256-step record block of a

@@ -23,11 +23,14 @@ subscription), security (an ACL grants agent I write on ``obs/I/*``, ``record/I`
 
 from __future__ import annotations
 
-from poscon.shared.cli.options import RUN_ID_RE
+import re
+
 from poscon.shared.errors import ProtocolError
 
 ROOT = "poscon/v1"
 LEADER_ID = 0
+RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+"""A run id: one key chunk (no '/', no wildcard), short enough for every key and payload."""
 
 
 def _run(run_id: str) -> str:

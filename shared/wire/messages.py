@@ -3,7 +3,7 @@
 Every message carries the protocol ``VERSION`` (checked by the codec) and the run id; every
 per-agent message carries its sender, which must equal the agent id in its key. Vectors are
 float64 arrays of exact, scenario-determined lengths (the codec checks them against a
-``Shapes`` record). Who sends what, on which key (see ``keys``):
+``record.rows.Shapes``). Who sends what, on which key (see ``keys``):
 
     follower -> nbrs ObserverState                  obs/I/P      one per step (w_i(k) only)
     follower -> clock RecordBlock                   record/I     every few steps, and when idle
@@ -62,7 +62,7 @@ class RecordBlock:
     """Follower ``sender``'s signals of steps first .. first+S-1, for the run record.
 
     ``rows[s]`` = [w(n0) | x(n_i) | eta(n_i), output feedback only | y(q) | u(m_i)] of step first+s
-    (``Shapes.row_width``); all of it known before step k's exchange, so the follower sends rows
+    (``record.rows.Shapes``); all of it known before step k's exchange, so the follower sends rows
     in blocks to the clock without delaying its neighbours.
     """
 
@@ -144,41 +144,6 @@ class Report:
 
 
 Message = ObserverState | RecordBlock | LeaderBlock | Grant | End | Ready | Report
-
-
-@dataclass(frozen=True)
-class Shapes:
-    """The exact vector lengths of one run, from the scenario (what the codec checks against)."""
-
-    n0: int
-    q: int
-    output_feedback: bool
-    followers: dict[int, tuple[int, int]]
-    """id -> (n_i, m_i)."""
-
-    def row_width(self, fid: int) -> int:
-        """Entries of one RecordBlock row of follower ``fid``: n0 + n (+ n) + q + m."""
-        n, m = self.followers[fid]
-        return self.n0 + n * (2 if self.output_feedback else 1) + self.q + m
-
-    def row_slices(self, fid: int) -> tuple[slice, slice, slice | None, slice, slice]:
-        """Where w, x, eta (None under state feedback), y, u sit in a row of follower ``fid``."""
-        n, m = self.followers[fid]
-        o = self.n0
-        w, x = slice(0, o), slice(o, o + n)
-        o += n
-        eta = None
-        if self.output_feedback:
-            eta = slice(o, o + n)
-            o += n
-        y = slice(o, o + self.q)
-        o += self.q
-        return w, x, eta, y, slice(o, o + m)
-
-    @staticmethod
-    def of(sc) -> "Shapes":  # sc: poscon.shared.model.scenario.Scenario (not imported: keep this pure)
-        return Shapes(n0=sc.leader.n, q=sc.leader.q, output_feedback=sc.controller == "output",
-                      followers={f.id: (f.n, f.m) for f in sc.followers})
 
 
 # Reasons a message is dropped (the counter keys of summary.json "dropped").
