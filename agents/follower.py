@@ -48,7 +48,9 @@ from poscon.shared.wire import codec, keys
 from poscon.shared.record.rows import Shapes
 from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report
 from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
-from poscon.shared.transport.zenoh_bus import Bus, SignalStop, apply_sched, open_bus, quiet_gc
+from poscon.shared.transport.base import Bus
+from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
+from poscon.shared.transport.zenoh_bus import open_bus
 
 _EMPTY: dict = {}
 
@@ -446,7 +448,7 @@ def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGa
 def run_agent(agent_factory, opts: RuntimeOptions) -> int:
     """Open the bus, run the agent to its end, close everything (also on SIGINT/SIGTERM)."""
     stop = threading.Event()
-    apply_sched(opts.sched)  # before zenoh starts its threads: they inherit the policy
+    prepare_runtime_process(opts)  # before zenoh starts its threads: they inherit the policy
     with SignalStop(stop) as sig:
         with open_bus(opts) as bus:
             agent = agent_factory(bus)

@@ -22,7 +22,7 @@ from poscon.shared.wire import codec, keys
 from poscon.shared.record.rows import Shapes
 from poscon.shared.wire.messages import MAX_WINDOW, LeaderBlock
 from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
-from poscon.shared.transport.zenoh_bus import Bus
+from poscon.shared.transport.base import Bus
 
 
 class LeaderAgent(AgentBase):

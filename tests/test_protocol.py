@@ -22,7 +22,7 @@ from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import MAX_WINDOW, Grant, ObserverState
 from poscon.shared.model.scenario import load_scenario
 from poscon.shared.sim.simulator import simulate
-from poscon.shared.transport.zenoh_bus import MemoryBus, MemoryNetwork
+from poscon.shared.transport.memory import MemoryBus, MemoryNetwork
 from tests.conftest import hand_design
 
 EXACT = 1e-12

@@ -437,7 +437,7 @@ def test_two_runs_side_by_side_do_not_interfere(tmp_path):
 
 def batch_allowed() -> bool:
     """Whether this machine lets a process choose SCHED_BATCH (a sandbox may refuse the call)."""
-    from poscon.shared.transport.zenoh_bus import apply_sched
+    from poscon.shared.transport.process import apply_sched
 
     ok: list[bool] = []
     t = threading.Thread(target=lambda: ok.append(apply_sched("batch")))  # a throwaway thread
@@ -448,7 +448,7 @@ def batch_allowed() -> bool:
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_BATCH") or not batch_allowed(), reason="no SCHED_BATCH here")
 def test_apply_sched_sets_the_policy_of_the_calling_thread_and_its_children():
-    from poscon.shared.transport.zenoh_bus import apply_sched
+    from poscon.shared.transport.process import apply_sched
 
     seen: dict[str, int] = {}
 

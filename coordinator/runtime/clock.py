@@ -43,7 +43,9 @@ from poscon.shared.record.rows import Shapes
 from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Grant
 from poscon.shared.record.trajectory import TrajectoryBuilder, write_run_dir
 from poscon.shared.model.scenario import Scenario, load_scenario, switching_signal
-from poscon.shared.transport.zenoh_bus import Bus, SignalStop, apply_sched, open_bus, quiet_gc
+from poscon.shared.transport.base import Bus
+from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
+from poscon.shared.transport.zenoh_bus import open_bus
 
 DEFAULT_WINDOW = 64
 """Measured choice (deploy/RUNTIME.md): on 2 cores the rate rises up to W = 32-64, flat beyond."""
@@ -460,7 +462,7 @@ def default_out(sc: Scenario, run_id: str) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     args = clock_parser().parse_args(argv)
     opts = runtime_options(args)
-    apply_sched(opts.sched)  # before zenoh and Rerun start threads: they inherit the policy
+    prepare_runtime_process(opts)  # before zenoh and Rerun start threads: they inherit the policy
     sc = load_scenario(args.scenario)
     T = sc.steps if args.steps is None else args.steps
     if T < 1:

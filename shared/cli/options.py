@@ -51,6 +51,10 @@ class RuntimeOptions:
     ``batch`` (SCHED_BATCH: a woken process does not preempt a running one mid-step) or
     ``normal`` (SCHED_OTHER)."""
 
+    pin_threads: bool = False
+    """Pin a Python thread state on every zenoh thread (``transport.gilpin``): a process-wide
+    effect, so off unless asked; the runtime programs ask by default (``--pin-threads on``)."""
+
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise ScenarioError("--mode", f"must be one of {', '.join(MODES)}, found {self.mode!r}")
@@ -78,7 +82,8 @@ class RuntimeOptions:
             out += ["--config", str(self.config)]
         if self.mode is not None:
             out += ["--mode", self.mode]
-        out += ["--run-id", self.run_id, "--deadline", repr(self.deadline), "--sched", self.sched]
+        out += ["--run-id", self.run_id, "--deadline", repr(self.deadline), "--sched", self.sched,
+                "--pin-threads", "on" if self.pin_threads else "off"]
         return out
 
 
@@ -98,6 +103,9 @@ def add_runtime_args(parser: argparse.ArgumentParser, *, run_id_required: bool =
     g.add_argument("--deadline", type=float, default=DEFAULT_DEADLINE, metavar="SECONDS",
                    help=f"seconds a step may take before the run fails (default {DEFAULT_DEADLINE:g})")
     add_sched_arg(g)
+    g.add_argument("--pin-threads", choices=("on", "off"), default="on",
+                   help="keep a Python thread state on each zenoh thread (default on: ~40 %% less "
+                        "system time per step; see transport/gilpin.py)")
 
 
 def add_sched_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -109,4 +117,5 @@ def add_sched_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> 
 def runtime_options(ns: argparse.Namespace) -> RuntimeOptions:
     """The shared flags of a parsed namespace, validated (``ScenarioError`` names the flag)."""
     return RuntimeOptions(connect=tuple(ns.connect), listen=tuple(ns.listen), config=ns.config,
-                          mode=ns.mode, run_id=ns.run_id, deadline=float(ns.deadline), sched=ns.sched)
+                          mode=ns.mode, run_id=ns.run_id, deadline=float(ns.deadline), sched=ns.sched,
+                          pin_threads=getattr(ns, "pin_threads", "on") == "on")
