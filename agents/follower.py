@@ -1,213 +1,42 @@
-"""Follower process of a distributed run: ``poscon follower SCENARIO --id I [--design FILE] [flags]``.
+"""A follower's state machine in a distributed run (the program is ``agents.process``).
 
-The process holds only its own model (A_i, B_i, C_i), its gains, the leader's A0, mu, and which
-agents can be its neighbours in which graph. Each step k it
+The agent holds only its own model (A_i, B_i, C_i), its gains, the leader's A0, mu, and which
+agents can be its neighbours in which graph (``model.graphs``). Each step k it
 
 1. sends w_i(k) in one ``ObserverState`` on the key of graph sigma(k) (``keys.observer``), which
-   only the neighbours of that graph subscribe to;
+   only its out-neighbours of that graph (``graphs.out_neighbours``) subscribe to;
 2. forms y_i(k), u_i(k) (``laws.follower_emit``: no neighbour data needed) and files the record
-   row of step k (w, x, eta, y, u), sent to the clock in ``RecordBlock``s;
-3. waits for w_j(k) of the neighbours of the *current* graph G_sigma(k) (and x0(k) when
-   a_i0 = 1), sums them in ``graphs.neighbours`` order and advances with the same ``laws`` calls
-   as the simulator (G = 1), then goes on with step k+1 once the clock's grant allows it.
+   row of step k in the one row layout (``record.rows``), sent to the clock in ``RecordBlock``s;
+3. waits for w_j(k) of the in-neighbours of the *current* graph G_sigma(k) (and x0(k) when
+   a_i0 = 1), and takes the step ``laws.follower_advance`` with them, summed in
+   ``graphs.neighbours`` order: the simulator's step (G = 1), so the values are its values; then
+   goes on with step k+1 once the clock's grant allows it.
 
-Anything else that arrives is dropped and counted per reason (``messages.DROP_REASONS``); the
-counts go to the clock in a ``Report`` at the end, and from there into ``summary.json``.
-
-All the work happens inside the subscriber callbacks (under one lock), on the zenoh thread that
-received the message: no thread hand-off. The main thread only waits for the end, for the clock's
-disappearance (liveliness DELETE), or for a signal. This module also holds ``AgentBase``, the
-start-up and shutdown protocol the leader shares:
-
-    declare subscribers -> declare token alive/agent/I -> see the tokens of the clock and of every
-    agent we exchange with -> put Ready -> (clock: everyone ready) Grant ... End -> put Report -> exit
-
-A token seen implies the subscribers declared before it are known on that link, so nothing
-published after Ready is lost to a late subscriber.
+Where it decides which neighbours to read: ``_accept`` (what a received state may be used for)
+and ``_pump`` (which states step k needs). Anything else that arrives is dropped and counted per
+reason (``messages.DROP_REASONS``); the counts go to the clock in the final ``Report``.
+All the work happens inside the subscriber callbacks (under one lock), on the thread that
+received the message: no thread hand-off.
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
-import threading
-import time
-from pathlib import Path
-from typing import Sequence
-
 import numpy as np
 
-from poscon.shared.sim import laws
-from poscon.shared.cli.options import RuntimeOptions, add_runtime_args, runtime_options
-from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
-from poscon.shared.errors import ProtocolError, RunError, ScenarioError
-from poscon.shared.model.gains import Design, FollowerGains, read_design
+from poscon.agents.base import AgentBase
+from poscon.shared.errors import ProtocolError
+from poscon.shared.model.gains import FollowerGains
 from poscon.shared.model.graphs import neighbours, out_neighbours, possible_neighbours
-from poscon.shared.wire import codec, keys
+from poscon.shared.model.scenario import Scenario
+from poscon.shared.model.seeded import initial_states
 from poscon.shared.record.rows import Shapes
-from poscon.shared.wire.messages import DROP_REASONS, MAX_WINDOW, End, Ready, RecordBlock, Report
-from poscon.shared.model.scenario import Scenario, initial_states, load_scenario
+from poscon.shared.sim import laws
+from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
-from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
-from poscon.shared.transport.zenoh_bus import open_bus
+from poscon.shared.wire import codec, keys
+from poscon.shared.wire.messages import MAX_WINDOW, RecordBlock
 
 _EMPTY: dict = {}
-
-STARTUP_TIMEOUT = 120.0
-"""Seconds an agent waits for the first grant before giving up (the launcher's bound is lower)."""
-
-
-class AgentBase:
-    """Start-up, grant bookkeeping, end and report: what leader and follower share.
-
-    Subclasses implement ``_declare()`` (subscribers and publisher), ``_on_grant_locked()`` and
-    set ``self.last_step``. Every callback runs under ``self.lock``.
-    """
-
-    agent_id: int
-    needs_sigma = True
-    """Whether this agent keeps sigma(k) from the grants (the leader's laws do not use it)."""
-    peers: frozenset[int]
-    """Agents whose tokens must be seen before Ready (those we publish to or receive from)."""
-
-    def __init__(self, bus: Bus, run_id: str, T: int, deadline: float) -> None:
-        self.bus, self.run_id, self.T, self.deadline = bus, run_id, T, deadline
-        self.lock = threading.Lock()
-        self.wake = threading.Event()
-        self.dropped = dict.fromkeys(DROP_REASONS, 0)
-        self.present: set[int] = set()
-        self.clock_present = False
-        self.clock_seen = False
-        self.ready_sent = False
-        self.upto = -1
-        self.window = MAX_WINDOW
-        self.sigma: dict[int, int] = {}
-        """step -> graph, for the open steps and the last MAX_WINDOW ones (``_forget_sigma``)."""
-        self.sigma_floor = 0
-        self.started_at: float | None = None
-        self.last_heard = time.monotonic()
-        self.end: End | None = None
-        self.failure: BaseException | None = None
-        self.last_step = -1
-        self.bus.on_error = self._fail
-
-    # -- plumbing ------------------------------------------------------------------------------
-
-    def _fail(self, e: BaseException) -> None:
-        if self.failure is None:
-            self.failure = e
-        self.wake.set()
-
-    def start(self) -> None:
-        rid = self.run_id
-        self._declare()
-        self.bus.subscribe(keys.grant(rid), self._on_grant)
-        self.bus.subscribe(keys.end(rid), self._on_end)
-        self.ready_pub = self.bus.publisher(keys.ready(rid, self.agent_id))
-        self.report_pub = self.bus.publisher(keys.report(rid, self.agent_id))
-        self.bus.token(keys.alive_agent(rid, self.agent_id))
-        self.bus.watch(keys.alive_sub(rid), self._on_alive)
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        try:
-            who = keys.parse_alive(self.run_id, key)
-        except ProtocolError:
-            return
-        with self.lock:
-            if who is None:
-                self.clock_present = alive
-                self.clock_seen |= alive
-                if not alive:
-                    self.wake.set()  # the clock is gone: the main loop ends the process
-            elif alive:
-                self.present.add(who)
-            else:
-                self.present.discard(who)
-            if not self.ready_sent and self.clock_present and self.peers <= self.present:
-                self.ready_sent = True
-                self.ready_pub.put(codec.encode(Ready(run_id=self.run_id, sender=self.agent_id, pid=os.getpid())))
-
-    def _on_grant(self, payload: bytes) -> None:
-        try:
-            g = codec.decode_grant(payload, self.run_id, self.n_graphs)
-        except ProtocolError as e:
-            self.dropped[e.reason] = self.dropped.get(e.reason, 0) + 1
-            return
-        with self.lock:
-            self.last_heard = time.monotonic()
-            if self.started_at is None:
-                self.started_at = self.last_heard
-            self.window = g.window
-            if self.needs_sigma:
-                floor = self.sigma_floor
-                for j, p in enumerate(g.sigma):
-                    if g.first + j >= floor:
-                        self.sigma.setdefault(g.first + j, p)
-            if g.upto > self.upto:
-                self.upto = min(g.upto, self.T)
-            self._on_grant_locked()
-
-    def _forget_sigma(self, before: int) -> None:
-        """Forget sigma(s) for s < before, also when a later grant repeats it: memory stays O(W)
-        whatever T (a dict entry per step grew a follower by ~50 bytes per step)."""
-        for s in range(self.sigma_floor, before):
-            self.sigma.pop(s, None)
-        self.sigma_floor = max(self.sigma_floor, before)
-
-    def _on_end(self, payload: bytes) -> None:
-        try:
-            e = codec.decode_end(payload, self.run_id)
-        except ProtocolError as err:
-            self.dropped[err.reason] = self.dropped.get(err.reason, 0) + 1
-            return
-        with self.lock:
-            self.end = e
-        self.wake.set()
-
-    # -- main thread ---------------------------------------------------------------------------
-
-    def wait(self, stop: threading.Event) -> int:
-        """Block until End, the clock's disappearance, a failure, a signal or a timeout."""
-        while True:
-            self.wake.wait(timeout=min(0.25, self.deadline / 4))
-            self.wake.clear()
-            self.idle()
-            if stop.is_set():
-                self._send_report()
-                return EXIT_INTERRUPTED
-            if self.failure is not None:
-                raise RunError(f"{self.name}: internal error in a callback: {self.failure!r}",
-                               agent=self.name, step=self.last_step)
-            if self.end is not None:
-                self._send_report()
-                if self.end.ok:
-                    return EXIT_OK
-                print(f"poscon {self.role}: run aborted by the clock: {self.end.message}", file=sys.stderr)
-                return EXIT_FAILED
-            now = time.monotonic()
-            if self.clock_seen and not self.clock_present:
-                raise RunError(f"{self.name}: the clock left the run (liveliness token deleted) "
-                               f"at step {self.last_step}", agent="clock", step=self.last_step)
-            if self.started_at is None and now - self.last_heard > STARTUP_TIMEOUT:
-                raise RunError(f"{self.name}: no grant from the clock within {STARTUP_TIMEOUT:g} s",
-                               agent="clock", step=-1)
-            if self.started_at is not None and now - self.last_heard > 2 * self.deadline + 1.0:
-                raise RunError(f"{self.name}: no word from the clock for {now - self.last_heard:.1f} s "
-                               f"(deadline {self.deadline:g} s) at step {self.last_step}",
-                               agent="clock", step=self.last_step)
-
-    def idle(self) -> None:
-        """Hook for the main loop between waits."""
-
-    def _send_report(self) -> None:
-        try:
-            with self.lock:
-                r = Report(run_id=self.run_id, sender=self.agent_id, last_step=self.last_step,
-                           dropped={k: v for k, v in self.dropped.items() if v})
-            self.report_pub.put(codec.encode(r))
-        except Exception:  # noqa: BLE001 -- a report is best effort; exit regardless
-            pass
 
 
 class FollowerAgent(AgentBase):
@@ -216,8 +45,8 @@ class FollowerAgent(AgentBase):
     role = "follower"
 
     def __init__(self, sc: Scenario, gains: FollowerGains, mu: float, fid: int, bus: Bus, run_id: str,
-                 T: int, seed: int | None, deadline: float) -> None:
-        super().__init__(bus, run_id, T, deadline)
+                 T: int, seed: int | None, deadline: float, *, time: TimeSource = SYSTEM_TIME) -> None:
+        super().__init__(bus, run_id, T, deadline, time=time)
         f = sc.follower(fid)
         self.agent_id = fid
         self.name = f"follower {fid}"
@@ -268,18 +97,15 @@ class FollowerAgent(AgentBase):
         if keys.LEADER_ID in self.possible:
             self.bus.subscribe(keys.leader(rid), self._on_leader)
 
-    def _drop(self, reason: str) -> None:
-        self.dropped[reason] = self.dropped.get(reason, 0) + 1
-
     def _make_on_obs(self, j: int, p: int):
-        shapes, rid, lock, decode = self.shapes, self.run_id, self.lock, codec.decode_observer_w
+        shapes, rid, lock, drops, decode = self.shapes, self.run_id, self.lock, self.drops, codec.decode_observer
 
         def on_obs(payload: bytes) -> None:
+            # the hot path, so ``codec.decode_or_drop`` written out: one call less per message
             try:
-                s, w = decode(payload, shapes, rid, j)
+                _, _, s, w = decode(payload, shapes, rid, j)
             except ProtocolError as e:
-                with lock:
-                    self._drop(e.reason)
+                drops.add(e.reason)
                 return
             with lock:
                 if self._accept(j, p, s, w):
@@ -288,11 +114,8 @@ class FollowerAgent(AgentBase):
         return on_obs
 
     def _on_leader(self, payload: bytes) -> None:
-        try:
-            b = codec.decode_leader_block(payload, self.shapes, self.run_id)
-        except ProtocolError as e:
-            with self.lock:
-                self._drop(e.reason)
+        b = codec.decode_or_drop(self.drops, codec.decode_leader_block, payload, self.shapes, self.run_id)
+        if b is None:
             return
         with self.lock:
             took = False
@@ -307,20 +130,20 @@ class FollowerAgent(AgentBase):
         """File w_j(s), sent for graph p, if it can be used; else count the drop. Holds the lock."""
         if s < self.k:
             q = self.sigma.get(s)  # None: too old to tell
-            self._drop("wrong_step" if q is None else "not_neighbour" if q != p else "duplicate")
+            self.drops.add("wrong_step" if q is None else "not_neighbour" if q != p else "duplicate")
             return False
         if s >= self.T or s > self.k + self.window:
-            self._drop("wrong_step")
+            self.drops.add("wrong_step")
             return False
         q = self.sigma.get(s)
         if q is not None and q != p:
-            self._drop("not_neighbour")  # sent for a graph that is not the one of step s
+            self.drops.add("not_neighbour")  # sent for a graph that is not the one of step s
             return False
         box = self.inbox.get(s)
         if box is None:
             box = self.inbox[s] = {}
         elif (j, p) in box:
-            self._drop("duplicate")
+            self.drops.add("duplicate")
             return False
         box[(j, p)] = w
         return True
@@ -389,7 +212,7 @@ class FollowerAgent(AgentBase):
         w(k+1) is sent as soon as it exists, before the plant update (``on_w``)."""
         for (j, q) in box:
             if q != p or j not in nb:
-                self._drop("not_neighbour")  # arrived before sigma(k) was known
+                self.drops.add("not_neighbour")  # arrived before sigma(k) was known
         self.inbox.pop(k, None)
         self.lead.pop(k, None)
         self._forget_sigma(k + 1 - MAX_WINDOW)
@@ -418,59 +241,3 @@ class FollowerAgent(AgentBase):
             if self.nrec and self.flushed_at == self.k:
                 self._flush()
             self.flushed_at = self.k
-
-
-# -- command line --------------------------------------------------------------------------------
-
-
-def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0] if with_id else None)
-    p.add_argument("scenario", help="scenario file or built-in name (paper, ...)")
-    if with_id:
-        p.add_argument("--id", type=int, required=True, help="this follower's id")
-        p.add_argument("--design", type=Path, default=None,
-                       help="design.json to read the gains from (default: compute them here)")
-    p.add_argument("--steps", type=int, default=None, help="T (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the initial states (default: the scenario's)")
-    add_runtime_args(p)
-    return p
-
-
-def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGains, float]:
-    if design_path is not None:
-        d: Design = read_design(design_path, sc)
-    else:  # lazy: only a follower started without a design pays for the solvers
-        from poscon.shared.theory.design import resolve_design
-        d = resolve_design(sc)
-    return d.for_follower(fid), d.mu
-
-
-def run_agent(agent_factory, opts: RuntimeOptions) -> int:
-    """Open the bus, run the agent to its end, close everything (also on SIGINT/SIGTERM)."""
-    stop = threading.Event()
-    prepare_runtime_process(opts)  # before zenoh starts its threads: they inherit the policy
-    with SignalStop(stop) as sig:
-        with open_bus(opts) as bus:
-            agent = agent_factory(bus)
-            sig.also_wake(agent.wake)
-            agent.start()
-            quiet_gc()
-            return agent.wait(stop)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = agent_parser("poscon follower", True).parse_args(argv)
-    opts = runtime_options(args)
-    sc = load_scenario(args.scenario)
-    if args.id not in sc.ids:
-        raise ScenarioError(sc.source, f"no follower with id {args.id} (ids: {list(sc.ids)})")
-    T = sc.steps if args.steps is None else args.steps
-    if T < 1:
-        raise ScenarioError("--steps", f"must be >= 1, found {T}")
-    gains, mu = _gains(sc, args.design, args.id)
-    return run_agent(lambda bus: FollowerAgent(sc, gains, mu, args.id, bus, opts.run_id, T, args.seed,
-                                                opts.deadline), opts)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -7,10 +7,11 @@ found late, Ctrl-C, a full disk) leaves any previous file untouched and no tempo
 
 from __future__ import annotations
 
+import json
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 
 @contextmanager
@@ -32,3 +33,8 @@ def write_text(path: str | Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     with atomic_target(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write ``data`` as indented JSON with a final newline (every JSON file poscon writes) atomically."""
+    write_text(path, json.dumps(data, indent=2) + "\n")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from poscon.shared.model.gains import Design, FollowerGains
-from poscon.shared.model.scenario import Scenario, load_scenario
+from poscon.shared.model.load import load_scenario
+from poscon.shared.model.scenario import Scenario
 
 
 def regulator_lstsq(sc: Scenario, fid: int) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from poscon.coordinator.cli import main as cli
 from poscon.shared.model.gains import read_design
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 
 POSCON = [str(Path(sys.executable).with_name("poscon"))]
 if not Path(POSCON[0]).exists():

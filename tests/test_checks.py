@@ -6,11 +6,10 @@ import json
 
 import pytest
 
-from poscon.shared.theory.checks import assumption2_sparse, run_checks
+from poscon.shared.theory.checks import run_checks
 from poscon.shared.theory.design import design_scenario
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.model.graphs import assumption2
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 
 ID_SET = {
     "leader.nonnegative", "leader.assumption1", "follower.nonnegative", "follower.positively_stabilizable",
@@ -54,7 +53,7 @@ def test_paper_facts(paper_report):
     assert _get(r, "leader.assumption1").passed and "diag([1., 1., 1.])" in _get(r, "leader.assumption1").detail
     cop = _get(r, "lyapunov.common_linear_copositive")
     assert not cop.passed and not cop.required and "Farkas" in cop.detail
-    failed = {(c.id, c.agent) for c in r.failed}
+    failed = {(c.id, c.agent) for c in r.failed()}
     assert failed == {("follower.positively_stabilizable", 3), ("follower.positively_stabilizable", 4),
                       ("mu.paper_bound", None)} | {("gains.closed_loop_nonnegative", i) for i in (1, 2, 3, 4)} | \
                      {("gains.observer_nonnegative", i) for i in (1, 2)}
@@ -76,7 +75,7 @@ def test_table(paper_report):
 
 def test_paper_repaired_passes_everything():
     r = run_checks(load_scenario("paper-repaired"))
-    assert r.ok, [(c.id, c.agent, c.detail) for c in r.failed]
+    assert r.ok, [(c.id, c.agent, c.detail) for c in r.failed()]
     assert _get(r, "mu.paper_bound").passed and r.mu.value == 0.165
     assert "designed" in _get(r, "gains.closed_loop_schur", 3).detail
 
@@ -89,7 +88,7 @@ def test_paper_copositive():
     # with mu = "auto" the choice is the exact nonnegativity bound 1/2, above the paper's 1/(N+1) = 1/3
     auto = run_checks(load_scenario("paper-copositive").with_changes(mu="auto"))
     assert auto.mu.value == pytest.approx(0.5) and not _get(auto, "mu.paper_bound").passed
-    assert {c.id for c in auto.failed} == {"mu.paper_bound"}
+    assert {c.id for c in auto.failed()} == {"mu.paper_bound"}
 
 
 def test_design_file_is_audited():
@@ -103,7 +102,7 @@ def test_design_file_is_audited():
 @pytest.mark.parametrize("seed,n", [(1, 3), (2, 8), (3, 25)])
 def test_generated_scenarios_pass(seed, n):
     r = run_checks(generate_scenario(n, seed=seed, switching="random"))
-    assert r.ok, [(c.id, c.agent, c.detail) for c in r.failed]
+    assert r.ok, [(c.id, c.agent, c.detail) for c in r.failed()]
 
 
 @pytest.mark.parametrize("violate,expected", [
@@ -117,16 +116,6 @@ def test_generated_scenarios_pass(seed, n):
 ])
 def test_each_violation_is_caught(violate, expected):
     r = run_checks(generate_scenario(6, seed=4, violate=violate))
-    got = {(c.id, c.agent) for c in r.failed}
+    got = {(c.id, c.agent) for c in r.failed()}
     assert expected <= got, got
     assert ("follower.nonnegative", 1) in got or violate != "nonnegative"
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_sparse_assumption2_agrees_with_graphs(seed):
-    for v in (None, "graph", "bidirected"):
-        sc = generate_scenario(9, seed=seed, violate=v, n_leader=1, extra_edges=1)
-        for g in sc.graphs:
-            a, b = assumption2(g, sc.ids), assumption2_sparse(g, sc.ids)
-            assert (a.holds, a.unreachable, a.one_way, a.strongly_connected, a.components) == \
-                   (b.holds, b.unreachable, b.one_way, b.strongly_connected, b.components)

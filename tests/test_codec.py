@@ -151,20 +151,36 @@ def test_any_finite_observer_state_round_trips(w, step):
 def test_encode_observer_state_is_encode_of_the_record(w, step):
     a = np.array(w)
     assert codec.encode_observer_state(RID, 2, step, a) == obs(step=step, w=w)
-    s, row = codec.decode_observer_w(obs(step=step, w=w), SH, RID, 2)
-    assert s == step and row.shape == (1, 3) and row.tobytes() == a.tobytes()
+    rid, sender, s, row = codec.decode_observer(obs(step=step, w=w), SH, RID, 2)
+    assert (rid, sender, s) == (RID, 2, step) and row.shape == (1, 3) and row.tobytes() == a.tobytes()
 
 
-@pytest.mark.parametrize("buf", [
-    obs(run="other"), obs(sender=1), obs(w=(1.0, math.nan, 0.0)), obs(w=(math.inf, 0.0, 0.0)), obs()[:-3],
-    b"\xc1\xff\x00", b"\x00" * (codec.MAX_PAYLOAD + 1),
-    msgpack.packb([VERSION + 1, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes()]),
-    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, True, np.ones(3).tobytes()], use_bin_type=True),
-    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(4).tobytes()], use_bin_type=True),
-    msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes(), 0], use_bin_type=True),
+@pytest.mark.parametrize("buf, why", [
+    (obs(run="other"), "foreign_run"), (obs(sender=1), "wrong_sender"), (obs(w=(1.0, math.nan, 0.0)), "non_finite"),
+    (obs(w=(math.inf, 0.0, 0.0)), "non_finite"), (obs()[:-3], "malformed"), (b"\xc1\xff\x00", "malformed"),
+    (b"\x00" * (codec.MAX_PAYLOAD + 1), "malformed"),
+    (msgpack.packb([VERSION + 1, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes()]), "version"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, True, np.ones(3).tobytes()], use_bin_type=True), "malformed"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(4).tobytes()], use_bin_type=True), "malformed"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, np.ones(3).tobytes(), 0], use_bin_type=True), "malformed"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 0, 4, np.ones(3).tobytes()], use_bin_type=True), "malformed"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 9, 4, np.ones(3).tobytes()], use_bin_type=True), "wrong_sender"),
+    (msgpack.packb([VERSION, Tag.OBSERVER_STATE, RID, 2, 4, msgpack.ExtType(1, b"x" * 24)], use_bin_type=True),
+     "malformed"),
 ])
-def test_decode_observer_w_rejects_what_decode_observer_state_rejects(buf):
-    assert reason(codec.decode_observer_w, buf, SH, RID, 2) == reason(codec.decode_observer_state, buf, SH, RID, 2)
+def test_the_hot_path_rejects_with_the_reason(buf, why):
+    assert reason(codec.decode_observer, buf, SH, RID, 2) == why
+
+
+def test_a_small_report_with_too_many_reasons_is_malformed():
+    """Small payloads are unpacked with msgpack's length-derived limits: the map bound is the codec's."""
+    names = [chr(c) for c in range(0x21, 0x7f)]  # one-byte keys: the map fits a small payload
+    body = [VERSION, Tag.REPORT, RID, 3, 9, dict.fromkeys(names[:codec.MAX_REASONS + 1], 1)]
+    buf = msgpack.packb(body, use_bin_type=True)
+    assert len(buf) <= codec._SMALL_PAYLOAD
+    assert reason(codec.decode_report, buf, RID, 3) == "malformed"
+    body[5] = dict.fromkeys(names[:codec.MAX_REASONS], 1)
+    assert len(codec.decode_report(msgpack.packb(body, use_bin_type=True), RID, 3).dropped) == codec.MAX_REASONS
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf])

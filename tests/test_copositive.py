@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from poscon.shared.theory.copositive import column_selection_test, common_linear_copositive, observer_modes
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 from poscon.shared.theory.tolerances import COPOSITIVE_TOL, spectral_radius
 
 H1 = np.array([[2.0, -1.0], [-1.0, 1.0]])

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from poscon.shared.theory.design import ModelCache, design_scenario, resolve_design, verify_gains
 from poscon.shared.errors import DesignError
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.model.scenario import Follower, load_scenario
+from poscon.shared.model.load import load_scenario
+from poscon.shared.model.scenario import Follower
 from poscon.shared.theory.tolerances import REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
 
 

@@ -8,11 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from poscon.shared.theory.checks import assumption2_sparse
+from poscon.shared.model.graphs import assumption2_sparse
 from poscon.shared.theory.generate import VIOLATIONS, generate_scenario
 from poscon.shared.theory.positive import best_spectral_radius
 from poscon.shared.theory.regulator import solve_regulator
-from poscon.shared.model.scenario import dumps_scenario, loads_scenario
+from poscon.shared.model.dump import dumps_scenario
+from poscon.shared.model.load import loads_scenario
 from poscon.shared.theory.stepsize import mu_bounds
 from poscon.shared.theory.tolerances import spectral_radius
 

@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 from poscon.shared.theory.generate import generate_scenario
 from poscon.shared.model.graphs import h_matrix
 from poscon.shared.theory.lyapunov import assumption1, common_quadratic
-from poscon.shared.model.scenario import Leader, load_scenario
+from poscon.shared.model.load import load_scenario
+from poscon.shared.model.scenario import Leader
 from poscon.shared.theory.stepsize import mu_bounds
 from poscon.shared.theory.tolerances import LYAP_TOL
 

@@ -9,8 +9,9 @@ from hypothesis import strategies as st
 
 from poscon.shared.theory.design import resolve_design
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.record.trajectory import lyapunov_values, summarize
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.summary import LYAPUNOV_RTOL, lyapunov_values, summarize
+from poscon.shared.model.load import load_scenario
 from poscon.shared.sim.simulator import simulate
 
 
@@ -24,7 +25,7 @@ def test_admissible_scenarios_stay_positive(seed, N, controller):
     assert s["positivity_ok"], s["followers"]
     assert s["observer_positivity_ok"]
     for f in traj.followers.values():
-        assert f.x.min() >= -1e-10 and f.w.min() >= -1e-10
+        assert f.x.min() >= -POSITIVITY_TOL and f.w.min() >= -POSITIVITY_TOL
 
 
 @settings(max_examples=20, deadline=None)
@@ -44,5 +45,5 @@ def test_lyapunov_function_never_increases(seed, N):
     sc = generate_scenario(N, seed=seed, steps=150)
     design = resolve_design(sc)
     V = lyapunov_values(simulate(sc, design), np.diag(design.P0))
-    assert np.all(np.diff(V) <= 1e-12 * max(1.0, V[0]))
+    assert np.all(np.diff(V) <= LYAPUNOV_RTOL * max(1.0, V[0]))
     assert V[-1] < V[0] or V[0] == 0

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from poscon.shared.theory.generate import PAPER_A0, PAPER_C0, _model
 from poscon.shared.theory.regulator import residual, solve_regulator
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 from poscon.shared.theory.tolerances import REGULATOR_TOL
 
 PAPER_X12 = np.array([[0.2939, 0.2456, 0.1952], [0.2873, 0.2486, 0.1823], [0.3531, 0.3772, 0.1524]])

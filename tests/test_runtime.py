@@ -29,14 +29,14 @@ from poscon.shared.theory.generate import generate_scenario
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import ObserverState
 from poscon.shared.record.trajectory import load_trajectory
-from poscon.shared.model.scenario import dumps_scenario, load_scenario
+from poscon.shared.model.dump import dumps_scenario
+from poscon.shared.model.load import load_scenario
 from poscon.shared.sim.simulator import simulate
+from tests.benchmarks.bench_runtime import FOLLOWER_PEAK_RSS_TARGET_MB, FOLLOWER_PSS_TARGET_MB
 from tests.conftest import hand_design
 
 pytestmark = pytest.mark.slow
 
-EXACT = 1e-12
-"""Largest difference allowed against the simulator (the same laws in the same order: 0)."""
 PY = sys.executable
 CLI = [PY, "-m", "poscon.coordinator.cli"]
 WAIT = 60.0
@@ -54,12 +54,7 @@ print(json.dumps({"rc": rc, "heavy": heavy, "peak_rss_mb": st['VmHWM'] / 1024, "
                   "file_mb": st['RssFile'] / 1024, "pss_mb": pss / 1024, "sched": os.sched_getscheduler(0)}))
 """
 """A real follower process that reports, at its exit, which heavy modules it imported, its memory
-and its scheduling policy.
-
-RSS counts the pages of shared libraries (the 33 MB zenoh .so, numpy's OpenBLAS) that happen to be
-mapped, which depends on the page cache (49-55 MB measured on Dec 12 in warm and fresh venvs; once
-61 MB in a freshly installed one, the same code): the test bounds PSS, the process's proportional
-share, and its private memory tightly, and the peak RSS loosely. ``bench_runtime.py`` reports RSS."""
+and its scheduling policy."""
 
 
 def free_port() -> int:
@@ -83,6 +78,15 @@ def run_processes(run_id: str) -> list[int]:
     return out
 
 
+def kill_run(launcher: subprocess.Popen, run_id: str) -> None:
+    """The way out of a test that started ``poscon run``: nothing of the run is left."""
+    if launcher.poll() is None:
+        launcher.kill()
+        launcher.wait(timeout=5)
+    for pid in run_processes(run_id):
+        os.kill(pid, signal.SIGKILL)
+
+
 def wait_gone(run_id: str, timeout: float) -> list[int]:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -94,17 +98,14 @@ def wait_gone(run_id: str, timeout: float) -> list[int]:
 
 
 def assert_exact(run_dir: Path, sc, seed=None) -> None:
+    """The run's trajectory.npz equals the simulator's, every array bit for bit."""
     traj = load_trajectory(run_dir)
     design = read_design(run_dir / "design.json", sc)
     ref = simulate(sc, design, steps=traj.steps, seed=seed).arrays()
     got = traj.arrays()
     assert set(got) == set(ref)
     for key, v in ref.items():
-        if v.dtype.kind in "fi":
-            assert got[key].shape == v.shape, key
-            assert np.max(np.abs(got[key] - v), initial=0.0) <= EXACT, key
-        else:
-            assert np.array_equal(got[key], v), key
+        np.testing.assert_array_equal(got[key], v, err_msg=key, strict=True)
 
 
 def summary(run_dir: Path) -> dict:
@@ -115,7 +116,7 @@ class Procs:
     """Clock, leader and followers started by hand (as on several hosts), cleaned up for sure."""
 
     def __init__(self, tmp: Path, sc, scenario_arg: str, T: int, *, run_id: str | None = None, window: int = 16,
-                 deadline: float = 2.0, connect: str | None = None, probe: set[int] = frozenset()) -> None:
+                 deadline: float = 2.0, connect: str | None = None, probe: frozenset[int | str] = frozenset()) -> None:
         self.tmp, self.sc, self.arg, self.T = tmp, sc, scenario_arg, T
         self.run_id = run_id or "t" + uuid.uuid4().hex[:10]
         self.window, self.deadline, self.connect, self.probe = window, deadline, connect, probe
@@ -130,7 +131,8 @@ class Procs:
         return ["--steps", str(self.T), "--run-id", self.run_id, "--deadline", str(self.deadline)]
 
     def start(self) -> None:
-        argv = CLI + ["clock", self.arg, "--design", str(self.design), "--out", str(self.out), "--window",
+        head = [PY, "-c", PROBE] if "clock" in self.probe else CLI
+        argv = head + ["clock", self.arg, "--design", str(self.design), "--out", str(self.out), "--window",
                       str(self.window), "--listen", self.endpoint, "--progress", "--rerun", "off", "--startup-timeout", "20",
                       *self.common()]
         if self.connect:
@@ -198,12 +200,12 @@ class Procs:
         self._clean = True
 
 
-def launch(tmp: Path, *args: str, run_id: str | None = None,
-           env: dict[str, str] | None = None) -> tuple[subprocess.CompletedProcess, Path, str]:
+def launch(tmp: Path, *args: str, run_id: str | None = None, env: dict[str, str] | None = None,
+           rerun: tuple[str, ...] = ("--rerun", "off")) -> tuple[subprocess.CompletedProcess, Path, str]:
     run_id = run_id or "L" + uuid.uuid4().hex[:10]
     out = tmp / f"run-{run_id}"
     try:
-        cp = subprocess.run(CLI + ["run", *args, "--out", str(out), "--run-id", run_id, "--rerun", "off", "--quiet"],
+        cp = subprocess.run(CLI + ["run", *args, "--out", str(out), "--run-id", run_id, *rerun, "--quiet"],
                             capture_output=True, text=True, timeout=120, env=env)
     finally:
         left = wait_gone(run_id, 10)
@@ -254,6 +256,60 @@ def test_other_scenarios_reproduce_the_simulator(tmp_path, case):
     assert_exact(out, sc, seed=5)
 
 
+def test_a_paced_run_takes_at_least_the_time_its_rate_implies(tmp_path):
+    """--rate 40 grants step k no earlier than k / 40 s after step 0: 20 steps take >= 0.5 s."""
+    cp, out, _ = launch(tmp_path, "paper", "--steps", "20", "--rate", "40")
+    assert cp.returncode == 0, cp.stderr
+    rt = summary(out)["runtime"]
+    assert rt["rate"] == 40.0 and rt["window"] == 1
+    assert rt["run_s"] >= 20 / 40, rt
+    assert_exact(out, load_scenario("paper"))
+
+
+def test_a_run_without_the_gil_state_pin_is_exact(tmp_path):
+    """``--pin-threads off`` reaches every child (their command lines, read while they run) and
+    the run still equals the simulator."""
+    run_id = "P" + uuid.uuid4().hex[:10]
+    out = tmp_path / "run"
+    p = subprocess.Popen(CLI + ["run", "paper", "--steps", "3000", "--out", str(out), "--run-id", run_id,
+                                "--rerun", "off", "--quiet", "--pin-threads", "off"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: dict[str, list[str]] = {}
+    try:
+        end = time.monotonic() + WAIT
+        while p.poll() is None and len(seen) < 7 and time.monotonic() < end:
+            for pid in run_processes(run_id):
+                try:
+                    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+                except OSError:
+                    continue
+                if len(argv) > 3 and argv[3] in ("clock", "leader", "follower"):
+                    name = argv[3] + (f" {argv[argv.index('--id') + 1]}" if "--id" in argv else "")
+                    seen[name] = argv
+            time.sleep(0.05)  # polling the OS process table, not synchronizing with the run
+        _, err = p.communicate(timeout=120)
+    finally:
+        kill_run(p, run_id)
+    assert p.returncode == 0, err
+    assert len(seen) == 7, sorted(seen)
+    for name, argv in seen.items():
+        i = argv.index("--pin-threads")
+        assert argv[i + 1] == "off", (name, argv)
+    assert_exact(out, load_scenario("paper"))
+
+
+def test_a_rerun_save_that_fails_is_an_error_after_the_record(tmp_path):
+    """run.rrd cannot be written (a directory is in the way): exit 1 with a message naming the
+    save output, and the rest of the run directory written as usual."""
+    run_id = "R" + uuid.uuid4().hex[:10]
+    (tmp_path / f"run-{run_id}" / "run.rrd").mkdir(parents=True)
+    cp, out, _ = launch(tmp_path, "paper", "--steps", "50", run_id=run_id, rerun=("--rerun", "save"))
+    assert cp.returncode == 1, cp.stderr
+    assert "Rerun output failed: save" in cp.stderr and str(out / "run.rrd") in cp.stderr, cp.stderr
+    assert summary(out)["status"] == "ok"
+    assert_exact(out, load_scenario("paper"))
+
+
 # -- what does not belong ------------------------------------------------------------------------
 
 
@@ -261,13 +317,15 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
     """A rogue Zenoh session on the run's mesh sends, at every G2 step, w = 1e3 as follower 4 on
     the key of graph G1 (4 is a neighbour of followers 1 and 5 in G1 only), and garbage of every
     kind. The values equal the simulator's and each follower counts exactly what it was sent.
-    Follower 1 also reports from inside its real process: no solver or viewer imported, RSS <= 60 MB."""
-    from poscon.shared.cli.options import RuntimeOptions
+    Follower 1 also reports from inside its real process: no solver or viewer imported, and its
+    memory within the documented targets (PSS, peak RSS); the clock, run with ``--rerun off``,
+    never imported rerun."""
+    from poscon.shared.transport.options import RuntimeOptions
     from poscon.shared.transport.zenoh_bus import open_bus
 
     sc = load_scenario("paper")
     T = 500
-    run = Procs(tmp_path, sc, "paper", T, probe={1})
+    run = Procs(tmp_path, sc, "paper", T, probe=frozenset({1, "clock"}))
     try:
         run.start()
         with open_bus(RuntimeOptions(connect=(run.endpoint,), run_id=run.run_id)) as rogue:
@@ -314,8 +372,10 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
         assert probe["rc"] == 0 and probe["heavy"] == [], probe
         if batch_allowed():  # --sched batch, the default
             assert probe["sched"] == os.SCHED_BATCH, probe
-        assert probe["pss_mb"] <= 60 and probe["anon_mb"] <= 30, probe  # RSS: see PROBE
-        assert probe["peak_rss_mb"] <= 70, probe  # VmHWM (ru_maxrss would count the forked pytest image)
+        assert probe["pss_mb"] <= FOLLOWER_PSS_TARGET_MB, probe
+        assert probe["peak_rss_mb"] <= FOLLOWER_PEAK_RSS_TARGET_MB, probe  # VmHWM (ru_maxrss would count pytest's image)
+        clock_probe = json.loads(run.clock.stdout.read().decode().strip().splitlines()[-1])
+        assert clock_probe["rc"] == 0 and "rerun" not in clock_probe["heavy"], clock_probe
     finally:
         run.cleanup()
     assert wait_gone(run.run_id, 5) == []
@@ -400,11 +460,7 @@ def test_ctrl_c_of_the_launcher_leaves_no_process_behind(tmp_path):
         traj = load_trajectory(out)
         assert all(np.isfinite(f.w).all() for f in traj.followers.values())
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(timeout=5)
-        for pid in run_processes(run_id):
-            os.kill(pid, signal.SIGKILL)
+        kill_run(p, run_id)
         p.stdout.close()
         p.stderr.close()
         shutil.rmtree(sockets, ignore_errors=True)
@@ -428,19 +484,24 @@ def test_two_runs_side_by_side_do_not_interfere(tmp_path):
             assert_exact(out, sc, seed=7 + i)
     finally:
         for rid, _, p in runs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(timeout=5)
-            for pid in run_processes(rid):
-                os.kill(pid, signal.SIGKILL)
+            kill_run(p, rid)
 
 
 def batch_allowed() -> bool:
-    """Whether this machine lets a process choose SCHED_BATCH (a sandbox may refuse the call)."""
-    from poscon.shared.transport.process import apply_sched
-
+    """Whether this machine lets a thread choose SCHED_BATCH (a sandbox may refuse the call),
+    asked of the OS directly in a throwaway thread, so the test process keeps its policy."""
+    if not hasattr(os, "SCHED_BATCH"):
+        return False
     ok: list[bool] = []
-    t = threading.Thread(target=lambda: ok.append(apply_sched("batch")))  # a throwaway thread
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+            ok.append(True)
+        except OSError:
+            ok.append(False)
+
+    t = threading.Thread(target=attempt)
     t.start()
     t.join()
     return ok == [True]

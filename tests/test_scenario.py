@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from numpy.testing import assert_array_equal
 
 from poscon.shared.errors import ScenarioError
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.model.scenario import (builtin_names, dumps_scenario, load_scenario, loads_scenario,
-                                    switching_signal, initial_states)
+from poscon.shared.model.dump import dumps_scenario
+from poscon.shared.model.load import builtin_names, load_scenario, loads_scenario
+from poscon.shared.model.seeded import switching_signal, initial_states
 
 GOOD = """
 name = "t"
@@ -143,12 +144,15 @@ def test_builtins_exist():
 def _same(a, b) -> None:
     assert (a.name, a.steps, a.controller, a.mu, a.seed, a.initial_range, a.description) == \
            (b.name, b.steps, b.controller, b.mu, b.seed, b.initial_range, b.description)
-    assert np.array_equal(a.leader.A, b.leader.A) and np.array_equal(a.leader.C, b.leader.C)
+    assert_array_equal(a.leader.A, b.leader.A)
+    assert_array_equal(a.leader.C, b.leader.C)
     assert a.ids == b.ids
     for f, g in zip(a.followers, b.followers):
         for k in ("A", "B", "C", "K1", "K3", "x"):
             u, v = getattr(f, k), getattr(g, k)
-            assert (u is None and v is None) or np.array_equal(u, v), (f.id, k)
+            assert (u is None) == (v is None), (f.id, k)
+            if u is not None:
+                assert_array_equal(u, v, err_msg=f"{f.id} {k}")
     assert a.graphs == b.graphs and a.switching == b.switching
 
 
@@ -163,14 +167,41 @@ def test_round_trip_generated_with_one_way_arcs_and_random_switching():
     assert any((j, i) not in set(g.arcs) for g in sc.graphs for i, j in g.arcs)
     back = loads_scenario(dumps_scenario(sc), "gen.toml")
     _same(sc, back)
-    assert np.array_equal(switching_signal(sc), switching_signal(back))
+    assert_array_equal(switching_signal(sc), switching_signal(back))
 
 
 def test_resolve_random_writes_out_the_draws():
     sc = generate_scenario(6, seed=2, switching="random")
     back = loads_scenario(dumps_scenario(sc, resolve_random=True), "r.toml")
     assert back.switching.kind == "sequence"
-    assert np.array_equal(switching_signal(sc), switching_signal(back))
+    assert_array_equal(switching_signal(sc), switching_signal(back))
     x0, xs = initial_states(sc)
     y0, ys = initial_states(back)
-    assert np.array_equal(x0, y0) and all(np.array_equal(xs[i], ys[i]) for i in xs)
+    assert_array_equal(x0, y0)
+    assert xs.keys() == ys.keys()
+    for i in xs:
+        assert_array_equal(xs[i], ys[i])
+
+
+def test_defaults_of_optional_sections():
+    """Without [initial] and [switching]: range [0, 1]; every graph in file order, one step each."""
+    text = GOOD.split("[switching]")[0].replace("[initial]\nrange = [0.0, 2.0]\n", "")
+    sc = loads_scenario(text, SRC)
+    assert sc.initial_range == (0.0, 1.0)
+    assert (sc.switching.kind, sc.switching.dwell, sc.switching.order) == ("periodic", 1, ("G1", "G2"))
+    sc = loads_scenario(text.replace("mu = 0.2\n", "").replace("steps = 10\n", ""), SRC)
+    assert sc.mu == "auto" and sc.steps == 200 and sc.controller == "output"
+
+
+@pytest.mark.parametrize("old,new,needles", [
+    ("id = 2", "id = true", ("follower #2: id", "expected an integer")),
+    ("[leader]\nA = [[1]]", "[leader]\nA = [[1, 0]]", ("leader: A", "square")),
+    ('kind = "periodic"', 'kind = "sequence"', ("switching", "unknown key 'order'")),
+    ('name = "G2"', "name = 3", ("graph #2: name", "non-empty string")),
+    ("edges = [[1, 2]]\nleader = [2]", "edges = [[1, 2]]\narcs = [[2, 1]]\nleader = [2]",
+     ("graph 'G2': arcs", "already given")),
+    ("edges = [[1, 2]]\nleader = [2]", "edges = [[1, 2]]\nleader = [2, 2]", ("graph 'G2': leader", "twice")),
+])
+def test_more_bad_files(old, new, needles):
+    assert old in GOOD, old
+    rejected(GOOD.replace(old, new, 1), *needles)

@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 
 from poscon.coordinator.cli import main as cli
-from poscon.shared.record.trajectory import load_trajectory, read_run_dir
-from poscon.shared.model.scenario import dumps_scenario, load_scenario
+from poscon.shared.record.rundir import read_run_dir
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.trajectory import load_trajectory
+from poscon.shared.model.dump import dumps_scenario
+from poscon.shared.model.load import load_scenario
 
 
 def poscon(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -79,14 +82,14 @@ def test_montecarlo_counts_negative_runs(tmp_path):
     assert worst == min(res["min_state_per_run"])
     for f in res["followers"].values():
         assert f["negative_runs"] == round(8 * f["negative_fraction"]) and (f["negative_runs"] > 0) == (
-            f["worst_min_state"] < -1e-10)
-    assert res["any_negative_fraction"] == np.mean([m < -1e-10 for m in res["min_state_per_run"]])
+            f["worst_min_state"] < -POSITIVITY_TOL)
+    assert res["any_negative_fraction"] == np.mean([m < -POSITIVITY_TOL for m in res["min_state_per_run"]])
 
 
 def test_montecarlo_is_deterministic_and_parallel_equals_serial(tmp_path):
     from poscon.coordinator.commands.montecarlo import montecarlo
     from poscon.shared.theory.design import resolve_design
-    from poscon.shared.model.scenario import load_scenario
+    from poscon.shared.model.load import load_scenario
 
     sc = load_scenario("paper")
     d = resolve_design(sc)

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numpy.testing import assert_array_equal
 
 from poscon.shared.model.graphs import adjacency, h_matrix
-from poscon.shared.record.trajectory import load_trajectory, save_trajectory, summarize
-from poscon.shared.model.scenario import initial_states, parse_scenario, switching_signal
+from poscon.shared.record.summary import summarize
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.rows import NO_INPUT, Shapes
+from poscon.shared.record.trajectory import load_trajectory, save_trajectory, trajectory_from_rows
+from poscon.shared.model.load import parse_scenario
+from poscon.shared.model.seeded import initial_states, switching_signal
 from poscon.shared.sim.simulator import run_stats, simulate
 
 from .conftest import hand_design
@@ -88,7 +92,7 @@ def test_agrees_with_literal_implementation(seed, N, controller, kind):
     traj = simulate(sc, design)
     ref = literal_run(sc, design, sc.steps)
     assert np.abs(traj.x0 - ref["x0"]).max() <= AGREE
-    assert np.array_equal(traj.sigma, switching_signal(sc))
+    assert_array_equal(traj.sigma, switching_signal(sc))
     for i in sc.ids:
         f = traj.followers[i]
         scale = 1 + np.abs(ref[f"x_{i}"]).max()
@@ -123,7 +127,7 @@ def test_record_round_trip(tmp_path, paper):
     back = load_trajectory(tmp_path)
     assert back.controller == "output" and back.graph_names == ("G1", "G2")
     for key, arr in traj.arrays().items():
-        assert np.array_equal(back.arrays()[key], arr), key
+        assert_array_equal(back.arrays()[key], arr, err_msg=key)
     assert set(np.load(tmp_path / "trajectory.npz").files) >= {"k", "sigma", "x0", "y0", "x_1", "w_1", "y_1",
                                                                "e_1", "u_1", "eta_1"}
     assert traj.y0.shape == (26,) and traj.followers[3].u.shape == (25,) and traj.followers[3].x.shape == (26, 2)
@@ -139,8 +143,9 @@ def test_run_stats_match_the_full_record(paper):
         assert stats.min_state[r] == s["min_state"]
         assert stats.min_observer_entry[r] == s["min_observer_entry"]
         assert (None if stats.first_negative_step[r] < 0 else stats.first_negative_step[r]) == s["first_negative_step"]
-        assert stats.final_abs_error[r] == pytest.approx(s["final_abs_error"], abs=1e-15)
-        assert stats.final_observer_error[r] == pytest.approx(s["final_observer_error"], abs=1e-15)
+        # both from record.derived, on the same bits: equal, not close
+        assert stats.final_abs_error[r] == s["final_abs_error"]
+        assert stats.final_observer_error[r] == s["final_observer_error"]
 
 
 def test_summary_flags_negative_states(paper):
@@ -151,29 +156,43 @@ def test_summary_flags_negative_states(paper):
     for fid in neg:
         f = traj.followers[int(fid)]
         k = s["followers"][fid]["first_negative_step"]
-        assert f.x[k].min() < 0 and (f.x[:k] >= -1e-10).all()
+        assert f.x[k].min() < -POSITIVITY_TOL and (f.x[:k] >= -POSITIVITY_TOL).all()
     assert s["positivity_ok"] == (not neg)
 
 
-def test_builder_rows_and_partial_records(paper):
-    """The clock's builder, filled in blocks, gives the simulator's arrays; a partial record says so."""
-    from poscon.shared.record.trajectory import TrajectoryBuilder
-
-    design = hand_design(paper, 0.3)
-    traj = simulate(paper, design, steps=30)
-    b = TrajectoryBuilder(paper, 30)
-    for k in range(31):
-        b.set_leader(k, traj.x0[k])
-        if k < 30:
-            b.set_sigma(k, int(traj.sigma[k]))
+def recorded_rows(sc, traj) -> dict[int, np.ndarray]:
+    """The simulator's trajectory as the rows followers file (``record.rows`` layout)."""
+    shapes = Shapes.of(sc)
+    K = traj.steps
+    rows = {}
     for fid, f in traj.followers.items():
-        steps = np.arange(31)
-        u = np.concatenate([f.u, [np.nan]]).reshape(31, -1)
-        b.set_rows(fid, steps, x=f.x, w=f.w, y=f.y.reshape(31, -1), u=u, eta=f.eta)
-    full = b.build()
-    for key, arr in traj.arrays().items():
-        assert np.array_equal(full.arrays()[key], arr), key
-    part = b.build(upto=12)
-    s = summarize(part, planned_steps=30)
-    assert s["complete"] is False and s["converged"] is False and s["steps"] == 12
-    assert summarize(full, planned_steps=30)["complete"] is True
+        u = np.concatenate([f.u.reshape(K, -1), np.full((1, sc.follower(fid).m), NO_INPUT)])
+        eta = f.eta if shapes.output_feedback else None
+        parts = shapes.row_parts(f.w, f.x, eta, f.y.reshape(K + 1, -1), u)
+        rows[fid] = np.concatenate(parts, axis=-1)
+        assert rows[fid].shape == (K + 1, shapes.row_width(fid))
+    return rows
+
+
+def test_trajectory_from_rows_and_partial_records(paper):
+    """Rows as followers file them give the simulator's arrays exactly; a partial record says so."""
+    design = hand_design(paper, 0.3)
+    names = tuple(g.name for g in paper.graphs)
+    for controller in ("output", "state"):
+        sc = paper.with_changes(controller=controller)
+        traj = simulate(sc, design, steps=30)
+        rows = recorded_rows(sc, traj)
+        full = trajectory_from_rows(Shapes.of(sc), sc.leader.C, traj.sigma, traj.x0, rows, names)
+        assert full.arrays().keys() == traj.arrays().keys()
+        for key, arr in traj.arrays().items():
+            assert_array_equal(full.arrays()[key], arr, err_msg=key)
+        part = trajectory_from_rows(Shapes.of(sc), sc.leader.C, traj.sigma, traj.x0[:13],
+                                    {fid: r[:13] for fid, r in rows.items()}, names)
+        assert part.steps == 12 and part.sigma.shape == (12,)
+        for key, arr in part.arrays().items():
+            if key not in ("graph_names", "controller"):
+                want = traj.arrays()[key]
+                assert_array_equal(arr, want[:12] if key == "sigma" or key.startswith("u_") else want[:13], err_msg=key)
+        s = summarize(part, planned_steps=30)
+        assert s["complete"] is False and s["converged"] is False and s["steps"] == 12
+        assert summarize(full, planned_steps=30)["complete"] is True

@@ -9,18 +9,12 @@ from hypothesis import strategies as st
 
 from poscon.shared.theory.generate import generate_scenario
 from poscon.shared.model.graphs import h_matrix
-from poscon.shared.model.scenario import load_scenario
-from poscon.shared.theory.stepsize import auto_mu, contraction_factor, graph_spectrum, h_sparse, mu_bounds
+from poscon.shared.model.load import load_scenario
+from poscon.shared.theory.stepsize import auto_mu, contraction_factor, graph_spectrum, mu_bounds
 from poscon.shared.theory.tolerances import EIGSH_MIN_N
 
 EIG_TOL = 1e-7
 """Agreement of eigsh and dense eigvalsh (EIG_REL_TOL 1e-8, relative)."""
-
-
-def test_h_sparse_equals_graphs_h_matrix():
-    sc = generate_scenario(15, seed=4, violate="bidirected")
-    for g in sc.graphs:
-        assert np.array_equal(h_sparse(g, sc.ids).toarray(), h_matrix(g, sc.ids))
 
 
 def test_paper_bounds():

@@ -29,7 +29,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from poscon.shared.theory.checks import run_checks
     from poscon.shared.model.gains import read_design
-    from poscon.shared.model.scenario import load_scenario
+    from poscon.shared.model.load import load_scenario
 
     sc = load_scenario(args.scenario)
     design = read_design(args.design, sc) if args.design is not None else None

@@ -47,7 +47,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from poscon.shared.theory.design import design_scenario
     from poscon.shared.model.gains import write_design
-    from poscon.shared.model.scenario import load_scenario
+    from poscon.shared.model.load import load_scenario
 
     sc = load_scenario(args.scenario)
     d = design_scenario(sc, method=args.method, keep_given=args.keep_given)

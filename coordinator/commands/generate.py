@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from poscon.shared import atomic
 from poscon.shared.errors import ScenarioError
 
 
@@ -36,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not sizes or min(sizes) < 1 or max(sizes) > 20:
         raise ScenarioError("--sizes", "each size must be between 1 and 20")
     from poscon.shared.theory.generate import generate_scenario
-    from poscon.shared.model.scenario import dumps_scenario
+    from poscon.shared.model.dump import dumps_scenario
 
     sc = generate_scenario(a.followers, seed=a.seed, sizes=sizes, n_graphs=a.graphs, steps=a.steps,
                            dwell=a.dwell, controller=a.controller, switching=a.switching, violate=a.violate)
@@ -44,9 +45,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.output is None:
         sys.stdout.write(text)
     else:
-        tmp = a.output.with_suffix(a.output.suffix + ".tmp")
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(a.output)
+        atomic.write_text(a.output, text)
         print(f"wrote {a.output}: {sc.N} followers, {len(sc.graphs)} graphs, sizes {sorted({f.n for f in sc.followers})}",
               file=sys.stderr)
     return 0

@@ -1,6 +1,6 @@
 """``poscon montecarlo``: R seeded runs over the initial-condition range, on every core.
 
-Run r draws its initial states with seed S + r (``scenario.initial_states``); the switching signal
+Run r draws its initial states with seed S + r (``model.seeded.initial_states``); the switching signal
 is the scenario's own for every run (resolved once), so runs differ only in x0(0) and x_i(0).
 Per follower: the fraction of runs in which a state entry went negative, the worst minimum over
 all runs, and quantiles of the convergence step (first step from which |e_i| stays within the
@@ -21,6 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from poscon.shared import atomic
 from poscon.shared.errors import ScenarioError
 
 QUANTILES = (0.5, 0.9, 0.99, 1.0)
@@ -30,8 +31,8 @@ def _chunk(args: tuple[str, dict, list[int], int]) -> list[dict[str, Any]]:
     """Worker: simulate a list of seeds; returns one small record per run (no arrays)."""
     scenario_text, design_dict, seeds, steps = args
     from poscon.shared.model.gains import design_from_dict
-    from poscon.shared.record.trajectory import summarize
-    from poscon.shared.model.scenario import loads_scenario
+    from poscon.shared.record.summary import summarize
+    from poscon.shared.model.load import loads_scenario
     from poscon.shared.sim.simulator import simulate
 
     sc = loads_scenario(scenario_text, "montecarlo")
@@ -49,7 +50,9 @@ def montecarlo(sc, design, runs: int, seed: int, steps: int | None = None, worke
                progress=None) -> dict[str, Any]:
     """Run the Monte Carlo study and aggregate it (the ``montecarlo.json`` content)."""
     from poscon.shared.model.gains import design_to_dict
-    from poscon.shared.model.scenario import Switching, dumps_scenario, switching_signal
+    from poscon.shared.model.dump import dumps_scenario
+    from poscon.shared.model.scenario import Switching
+    from poscon.shared.model.seeded import switching_signal
 
     T = sc.steps if steps is None else steps
     sig = switching_signal(sc, T)
@@ -110,7 +113,8 @@ def write_histogram(result: dict[str, Any], path: Path) -> None:
                  f"{100 * result['any_negative_fraction']:.1f}% with a negative state")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic.atomic_target(path) as tmp:  # the temporary keeps ".png": matplotlib picks the format by it
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -144,16 +148,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ScenarioError("--seed", f"must be >= 0, found {args.seed}")
     from poscon.coordinator.commands.progress import ProgressBar
     from poscon.coordinator.commands.simulate import prepare
-    from poscon.shared.record.trajectory import default_run_dir
+    from poscon.shared.record.rundir import default_run_dir
 
     sc, design = prepare(args.scenario, args.controller)
     out = args.out or default_run_dir("montecarlo", sc.name)
     result = montecarlo(sc, design, args.runs, args.seed, args.steps, args.workers,
                         progress=ProgressBar(f"montecarlo {sc.name}"))
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "montecarlo.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    tmp.replace(out / "montecarlo.json")
+    atomic.write_json(out / "montecarlo.json", result)
     write_histogram(result, out / "montecarlo.png")
     print(json.dumps(result, indent=2) if args.json else format_result(result))
     print(f"\nwritten: {out / 'montecarlo.json'}, {out / 'montecarlo.png'}")

@@ -9,14 +9,15 @@ and write ``REPORT.md`` with the figures. Each claim gets a verdict computed fro
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from poscon.shared import atomic
 from poscon.shared.errors import ScenarioError
+from poscon.shared.record.derived import POSITIVITY_TOL
 
 # The paper's printed regulator solutions (Section 5), to 4 decimals.
 PAPER_XU: dict[int, tuple[list[list[float]], list[list[float]]]] = {
@@ -26,7 +27,10 @@ PAPER_XU: dict[int, tuple[list[list[float]], list[list[float]]]] = {
 }
 PAPER_XU[2] = PAPER_XU[1]
 PAPER_XU[4] = PAPER_XU[3]
-PRINT_TOL = 5e-5  # "to 4 decimals"
+PRINT_TOL = 5e-5
+"""The paper prints X_i, U_i and K1_i to 4 decimals: half a unit of the last printed digit."""
+OBSERVER_SETTLED = 1e-2
+"""Fig. 2a's "||w~_i|| converges to 0 quickly", read as: below this at T."""
 
 
 @dataclass(frozen=True)
@@ -142,11 +146,11 @@ def claims_for(report: dict[str, Any], cop: dict[str, Any], design, runs: dict[s
     out.append(Claim("Sec. 5, Fig. 2a", "the observer errors ||w~_i|| converge to 0 quickly",
                      "||w~_i(T)||: " + ", ".join(f"{i}: {_fmt(f['final_observer_error'])}" for i, f in sim["followers"].items())
                      + f" at T = {sim['steps']}",
-                     "holds" if all(f["final_observer_error"] is not None and f["final_observer_error"] < 1e-2
+                     "holds" if all(f["final_observer_error"] is not None and f["final_observer_error"] < OBSERVER_SETTLED
                                     for f in sim["followers"].values()) else "fails"))
     out.append(Claim("Sec. 5, Fig. 2b", "w_2(k) stays nonnegative",
                      f"min entry of w_2 = {_fmt(f2.get('min_observer_entry'))}",
-                     "holds" if f2.get("min_observer_entry") is not None and f2["min_observer_entry"] >= -1e-10 else "fails"))
+                     "holds" if f2.get("min_observer_entry") is not None and f2["min_observer_entry"] >= -POSITIVITY_TOL else "fails"))
     tol = sim["tolerances"]["convergence_abs"]
     rate, last = decay(traj) if traj is not None else (float("nan"), float("nan"))
     more = (np.log(tol / last) / np.log(rate)) if 0 < rate < 1 and last > tol else 0.0
@@ -193,9 +197,7 @@ def write_report(path: Path, claims: list[Claim], extras: dict[str, str]) -> Non
     lines += [""]
     for title, body in extras.items():
         lines += [f"## {title}", "", body, ""]
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -213,8 +215,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from poscon.coordinator.commands.progress import ProgressBar
     from poscon.shared.theory.checks import run_checks
     from poscon.shared.theory.design import resolve_design
-    from poscon.shared.record.trajectory import default_run_dir, format_summary, write_run_dir
-    from poscon.shared.model.scenario import load_scenario
+    from poscon.shared.record.rundir import default_run_dir, write_run_dir
+    from poscon.shared.record.summary import format_summary
+    from poscon.shared.model.load import load_scenario
     from poscon.shared.sim.simulator import simulate
 
     out = args.out or default_run_dir("reproduce", "paper")
@@ -222,10 +225,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     sc = load_scenario("paper")
     design = resolve_design(sc)
     report = run_checks(sc).to_json()
-    (out / "checks-paper.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    atomic.write_json(out / "checks-paper.json", report)
     cop_sc = load_scenario("paper-copositive")
     cop = run_checks(cop_sc).to_json()
-    (out / "checks-paper-copositive.json").write_text(json.dumps(cop, indent=2) + "\n", encoding="utf-8")
+    atomic.write_json(out / "checks-paper-copositive.json", cop)
     print(f"checks: paper {'all pass' if report['ok'] else 'some FAIL'}; "
           f"paper-copositive {'all pass' if cop['ok'] else 'some FAIL'}")
 
@@ -240,7 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_figures(traj, d / "figures", title=f"paper ({ctrl} feedback, published gains)")
         print(f"\n{ctrl} feedback, published gains:\n{format_summary(runs[ctrl])}")
     mc = montecarlo(sc, design, args.runs, seed=0, progress=ProgressBar("montecarlo"))
-    (out / "montecarlo.json").write_text(json.dumps(mc, indent=2) + "\n", encoding="utf-8")
+    atomic.write_json(out / "montecarlo.json", mc)
     write_histogram(mc, out / "montecarlo.png")
     print("\n" + format_result(mc))
     rep_sc = load_scenario("paper-repaired")

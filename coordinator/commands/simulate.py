@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
 def prepare(scenario: str, controller: str | None = None, design_file: Path | None = None):
     """(scenario, design) as a run uses them: the scenario's given gains where it has them."""
     from poscon.shared.model.gains import read_design
-    from poscon.shared.model.scenario import load_scenario
+    from poscon.shared.model.load import load_scenario
 
     sc = load_scenario(scenario)
     if controller:
@@ -49,7 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sc, design = prepare(args.scenario, args.controller, args.design)
 
     from poscon.coordinator.commands.progress import ProgressBar
-    from poscon.shared.record.trajectory import default_run_dir, format_summary, write_run_dir
+    from poscon.shared.record.rundir import default_run_dir, write_run_dir
+    from poscon.shared.record.summary import format_summary
     from poscon.shared.sim.simulator import simulate
 
     out = args.out or default_run_dir("simulate", sc.name)

@@ -5,8 +5,8 @@
 2. starts the clock (listening on a fresh Unix socket in a private directory, ``--transport
    unix``, the default on Linux, or on a free loopback port, ``--transport tcp``, retried on
    another if that one is taken meanwhile), waits for it to listen, then the leader and every
-   follower, each a separate OS process (``subprocess``, never fork) in one process group, under
-   ``--sched`` (SCHED_BATCH by default);
+   follower, each a separate OS process (``subprocess``, never fork) in one process group, each
+   with the same ``--sched`` (SCHED_BATCH by default) and ``--pin-threads`` (on by default);
 3. shows progress, waits for the end, prints the summary, exits with the clock's status.
 
 Topology (``--mode``, default ``auto``: peer up to 20 followers, router beyond): ``peer`` -- every process is a Zenoh peer listening on its own
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import json
 import os
 import secrets
@@ -39,23 +40,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Sequence
 
-from poscon.shared.cli.options import DEFAULT_DEADLINE, add_sched_arg
-from poscon.shared.wire.keys import RUN_ID_RE
+from poscon.agents.process import planned_steps
+from poscon.coordinator.runtime.clock import ClockOptions
+from poscon.coordinator.viz.options import add_rerun_args, options_from_args, rerun_argv
+from poscon.shared.cli.args import add_process_args, process_kwargs
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from poscon.shared.errors import RunError, ScenarioError
-from poscon.shared.wire.messages import MAX_WINDOW
-from poscon.shared.model.scenario import Scenario, load_scenario
+from poscon.shared.model.load import load_scenario
+from poscon.shared.model.scenario import Scenario
+from poscon.shared.transport.options import DEFAULT_DEADLINE, RuntimeOptions
+from poscon.shared.wire.messages import STARTUP_TIMEOUT
 
 LISTEN_TIMEOUT = 30.0
 """Seconds the clock may take to open its session and listen."""
 PORT_ATTEMPTS = 5
 AUTO_PEER_MAX = 20
-"""``--mode auto``: a peer mesh up to this many followers, a router beyond. Measured at N = 50 on 2
-cores (deploy/RUNTIME.md): the same steps/s, follower RSS 51 MB instead of 67 MB (one link per
-agent instead of N + 1), start-up 7 s instead of 9.5 s."""
+"""``--mode auto``: a peer mesh up to this many followers, a router beyond: one link per agent
+instead of N + 1 costs memory and start-up in a large mesh, not speed (deploy/RUNTIME.md)."""
 DEFAULT_TRANSPORT = "unix" if hasattr(socket, "AF_UNIX") and sys.platform.startswith("linux") else "tcp"
-"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, but a message
-costs about half the kernel time of loopback TCP (measured: deploy/RUNTIME.md)."""
+"""Local runs use Unix-domain sockets where they exist: the same Zenoh session API, at a lower
+kernel cost per message than loopback TCP (deploy/RUNTIME.md)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -66,20 +70,26 @@ class RunPlan:
     """What the children load (an absolute file path, or a built-in name)."""
     sc: Scenario
     out: Path
-    run_id: str
     steps: int
     seed: int | None
-    window: int | None
-    rate: float | None
-    deadline: float
+    pacing: ClockOptions
+    """The clock's window, rate and roll-call timeout."""
+    runtime: RuntimeOptions
+    """Run id, deadline and the process knobs (``--sched``, ``--pin-threads``) of every child;
+    each child's endpoints and mode are set per process."""
     mode: str
     rerun_argv: tuple[str, ...]
-    startup_timeout: float
     quiet: bool
     transport: str = DEFAULT_TRANSPORT
     """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
-    sched: str = "batch"
-    """Scheduling policy of every child (``--sched``, ``transport.apply_sched``)."""
+
+    @property
+    def run_id(self) -> str:
+        return self.runtime.run_id
+
+    @property
+    def deadline(self) -> float:
+        return self.runtime.deadline
 
 
 def _free_port() -> int:
@@ -143,12 +153,11 @@ class Launch:
         self.procs[name] = p
         return p
 
-    def _common(self) -> list[str]:
+    def _common(self, **network: object) -> list[str]:
+        """--steps, --seed and the runtime flags of a child with its own ``network`` options."""
         pl = self.plan
-        out = ["--steps", str(pl.steps), "--run-id", pl.run_id, "--deadline", repr(pl.deadline), "--sched", pl.sched]
-        if pl.seed is not None:
-            out += ["--seed", str(pl.seed)]
-        return out
+        out = ["--steps", str(pl.steps)] + (["--seed", str(pl.seed)] if pl.seed is not None else [])
+        return out + dataclasses.replace(pl.runtime, **network).argv()
 
     def start_clock(self) -> str:
         """Start the clock on a free port; returns the endpoint agents connect to."""
@@ -156,12 +165,8 @@ class Launch:
         for attempt in range(PORT_ATTEMPTS):
             ep = self._endpoint(f"clock{attempt}")
             argv = ["clock", pl.scenario_arg, "--design", str(pl.out / "design.json"), "--out", str(pl.out),
-                    "--listen", ep, "--mode", "router" if pl.mode == "router" else "peer", "--progress",
-                    "--startup-timeout", repr(pl.startup_timeout), *self._common(), *pl.rerun_argv]
-            if pl.window is not None:
-                argv += ["--window", str(pl.window)]
-            if pl.rate is not None:
-                argv += ["--rate", repr(pl.rate)]
+                    "--progress", *pl.pacing.argv(),
+                    *self._common(listen=(ep,), mode="router" if pl.mode == "router" else "peer"), *pl.rerun_argv]
             if self.pgid is not None:  # a previous attempt failed: start a fresh group
                 self.pgid = None
             clock = self._spawn("clock", argv, stdout=subprocess.PIPE)
@@ -193,18 +198,18 @@ class Launch:
 
     def start_agents(self, endpoint: str) -> None:
         pl = self.plan
-        net = ["--connect", endpoint, "--mode", "client" if pl.mode == "router" else "peer"]
 
-        def listen(name: str) -> list[str]:
+        def net(name: str) -> list[str]:
             # a peer must listen where the others reach it (no relaying since Zenoh 1.9); with
             # tcp the agent picks a free port itself, a socket path is chosen here
-            return ["--listen", self._endpoint(name)] if pl.mode != "router" and pl.transport == "unix" else []
+            listen = (self._endpoint(name),) if pl.mode != "router" and pl.transport == "unix" else ()
+            return self._common(connect=(endpoint,), mode="client" if pl.mode == "router" else "peer", listen=listen)
 
-        self._spawn("leader", ["leader", pl.scenario_arg, *self._common(), *net, *listen("leader")])
+        self._spawn("leader", ["leader", pl.scenario_arg, *net("leader")])
         design = str(pl.out / "design.json")
         for f in pl.sc.followers:
             self._spawn(f"follower {f.id}", ["follower", pl.scenario_arg, "--id", str(f.id), "--design", design,
-                                             *self._common(), *net, *listen(f"follower{f.id}")])
+                                             *net(f"follower{f.id}")])
 
     # -- run -----------------------------------------------------------------------------------
 
@@ -314,52 +319,30 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=("unix", "tcp"), default=DEFAULT_TRANSPORT,
                    help="how the local processes talk: unix (Unix-domain sockets, the default on Linux) "
                         "or tcp (loopback ports)")
-    add_sched_arg(p)
+    add_process_args(p)
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
-    p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
-                   help="seconds to wait for every agent to be present (default 60)")
+    p.add_argument("--startup-timeout", type=float, default=STARTUP_TIMEOUT, metavar="S",
+                   help=f"seconds to wait for every agent to be present (default {STARTUP_TIMEOUT:g})")
     p.add_argument("--quiet", action="store_true", help="no progress, only the summary")
-    try:
-        from poscon.coordinator.viz.sink import add_rerun_args
-        add_rerun_args(p)
-    except ImportError:
-        p.add_argument("--rerun", action="append", default=None)
+    add_rerun_args(p)
     return p
 
 
-def _rerun_argv(args: argparse.Namespace, out: Path) -> tuple[str, ...]:
-    """The --rerun flags to pass on to the clock (``rerun_sink.rerun_argv``, the inverse of its
-    parser), validated here first: a bad combination is exit 2 before any process starts."""
-    try:
-        from poscon.coordinator.viz.sink import options_from_args, rerun_argv
-    except ImportError:  # the stand-in parser above: plain mode words
-        return tuple(w for mode in getattr(args, "rerun", None) or [] for w in ("--rerun", mode))
-    options_from_args(args, out)
-    return tuple(rerun_argv(args))
-
-
 def plan_from_args(args: argparse.Namespace) -> RunPlan:
+    """The validated plan (``ScenarioError`` names the flag: exit 2 before any process starts)."""
     sc = load_scenario(args.scenario)
     path = Path(args.scenario)
     scenario_arg = str(path.resolve()) if path.is_file() else args.scenario
-    run_id = args.run_id or new_run_id()
-    if not RUN_ID_RE.match(run_id):
-        raise ScenarioError("--run-id", f"must match {RUN_ID_RE.pattern}, found {run_id!r}")
-    steps = sc.steps if args.steps is None else args.steps
-    if steps < 1:
-        raise ScenarioError("--steps", f"must be >= 1, found {steps}")
-    if args.window is not None and not 1 <= args.window <= MAX_WINDOW:
-        raise ScenarioError("--window", f"must be in 1..{MAX_WINDOW}, found {args.window}")
-    if args.rate is not None and not args.rate > 0:
-        raise ScenarioError("--rate", f"must be a positive number of steps per second, found {args.rate}")
-    if not 0 < args.deadline <= 3600:
-        raise ScenarioError("--deadline", f"must be in (0, 3600], found {args.deadline}")
-    out = args.out if args.out is not None else Path("runs") / f"{sc.name}-{run_id}"
+    runtime = RuntimeOptions(run_id=args.run_id or new_run_id(), deadline=float(args.deadline),
+                             **process_kwargs(args))
+    pacing = ClockOptions(rate=args.rate, startup_timeout=float(args.startup_timeout),
+                          **({} if args.window is None else {"window": args.window}))
+    out = args.out if args.out is not None else Path("runs") / f"{sc.name}-{runtime.run_id}"
+    options_from_args(args, out)  # the --rerun flags are the clock's: checked here first
     mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
-    return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), run_id=run_id, steps=steps, seed=args.seed,
-                   window=args.window, rate=args.rate, deadline=float(args.deadline), mode=mode,
-                   rerun_argv=_rerun_argv(args, out), startup_timeout=float(args.startup_timeout), quiet=args.quiet,
-                   transport=args.transport, sched=args.sched)
+    return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), steps=planned_steps(sc, args.steps),
+                   seed=args.seed, pacing=pacing, runtime=runtime, mode=mode, rerun_argv=tuple(rerun_argv(args)),
+                   quiet=args.quiet, transport=args.transport)
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
@@ -381,7 +364,7 @@ def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
     if "error" in s:
         lines.append(f"  error     {s['error']['message']}")
     if "followers" in s:  # the same table as `poscon simulate`
-        from poscon.shared.record.trajectory import format_summary
+        from poscon.shared.record.summary import format_summary
 
         lines += ["", format_summary(s)]
     lines.append(f"\nrun record: {plan.out}")

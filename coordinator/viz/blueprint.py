@@ -33,6 +33,8 @@ if TYPE_CHECKING:
 
 LEADER = "0"
 """Graph node id of the leader."""
+TIMELINE = "step"
+"""The one timeline: step k."""
 
 # One color per follower, reused in every view so follower i looks the same everywhere
 # (matplotlib's tab10 without the red, which is kept for negative-entry markers).
@@ -146,7 +148,7 @@ def build_blueprint(sc: "Scenario", paths: EntityPaths) -> Any:
     )
     return rrb.Blueprint(
         rrb.Tabs(figures, per_follower, active_tab=0),
-        rrb.TimePanel(timeline="step", play_state="following"),
+        rrb.TimePanel(timeline=TIMELINE, play_state="following"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         auto_views=False,

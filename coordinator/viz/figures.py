@@ -1,4 +1,4 @@
-"""PNG figures of a run, as the paper plots them (matplotlib, Agg backend; coordinator side only).
+"""PNG figures of a run, as the paper plots them (matplotlib, Agg; coordinator side only).
 
 observer_error.png  ||w~_i(k)|| = ||x0(k) - w_i(k)||   (paper Fig. 2a, log scale)
 observer_state.png  w_j(k) of one follower (Fig. 2b shows w_2)
@@ -7,104 +7,209 @@ plant_state.png     x_j(k) of one follower (Fig. 4 shows x_2)
 outputs.png         y0(k) and every y_i(k)
 min_state.png       min_r x_i,r(k) per follower: positivity at a glance
 Negative state entries are marked with red crosses and the region below zero is shaded.
+
+Long series are drawn through :func:`envelope`: per pixel column of the figure, the smallest and
+the largest sample it covers, in time order. A line through those points covers exactly the pixels
+the full line would (each column spans its samples' range, and consecutive columns join), so a
+single-step spike still shows, on linear and log axes alike (log is monotone: the extremes are the
+same samples). Negative-entry crosses are drawn one per pixel column and component that holds a
+negative entry, at that column's most negative sample: every column with a negative entry is
+marked; the count in the title is over all entries.
+
+matplotlib is imported only when a figure is made (``make_figures``), without pyplot: figures are
+plain ``matplotlib.figure.Figure`` objects on an Agg canvas, never registered with a GUI.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from poscon.shared.record.trajectory import POSITIVITY_TOL, Trajectory
+from poscon.shared.record import derived
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+FIGSIZE = (7.0, 4.0)
+"""Inches."""
+DPI = 110
+WIDTH_PX = int(FIGSIZE[0] * DPI)
+"""The figures' pixel width: the number of envelope columns (the axes are narrower, so a column
+never covers more than one pixel)."""
+# Fixed margins instead of tight_layout (which draws every figure twice): room for the tick
+# labels, the axis labels and a one-line title at this size and font.
+_MARGINS = {"left": 0.11, "right": 0.975, "bottom": 0.12, "top": 0.92}
+NAMES = ("observer_error", "observer_state", "tracking_error", "plant_state", "outputs", "min_state")
 
 
-def _plt():
-    import matplotlib
+def _runs(v: np.ndarray, width: int) -> tuple[np.ndarray, int, int]:
+    """v (n, r) cut into runs of c = ceil(n / width) samples: (blocks (runs, c, r), c, runs). The
+    last run is padded with the last sample (never a new extreme; its index clips back to n - 1)."""
+    n = v.shape[0]
+    c = -(-n // width)
+    runs = -(-n // c)
+    pad = runs * c - n
+    vp = np.concatenate([v, np.repeat(v[-1:], pad, axis=0)]) if pad else v
+    return vp.reshape(runs, c, -1), c, runs
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    return plt
+def envelope(k: np.ndarray, values: np.ndarray, width: int = WIDTH_PX) -> tuple[np.ndarray, np.ndarray]:
+    """(k', v') to draw instead of the series (k, values), both (n,).
+
+    The same arrays when n <= 2 width (nothing to gain). Otherwise the samples are cut into at most
+    ``width`` runs of ceil(n / width) consecutive samples and each run gives two points, its
+    argmin and its argmax, the earlier first: (2 runs,) each, in time order. NaN samples are kept
+    (argmin/argmax pick them), so the line breaks where the full line would.
+    """
+    k = np.asarray(k)
+    v = np.asarray(values)
+    n = v.shape[0]
+    if n <= 2 * width:
+        return k, v
+    blocks, c, runs = _runs(v.reshape(n, 1), width)
+    lo, hi = blocks[:, :, 0].argmin(axis=1), blocks[:, :, 0].argmax(axis=1)
+    base = np.arange(runs) * c
+    idx = np.minimum(np.stack([np.minimum(lo, hi), np.maximum(lo, hi)], axis=1).reshape(-1) + np.repeat(base, 2),
+                     n - 1)
+    return k[idx], v[idx]
 
 
-def _mark_negative(ax, k: np.ndarray, values: np.ndarray) -> int:
-    """Shade y < 0 and cross every negative entry; returns how many were marked."""
+def negative_marks(k: np.ndarray, values: np.ndarray, width: int = WIDTH_PX) -> tuple[np.ndarray, np.ndarray]:
+    """(k', v') of the negative-entry crosses for values (n,) or (n, r): every entry below
+    -POSITIVITY_TOL when n <= 2 width, else one per run of :func:`envelope` (pixel column) and
+    component that holds one, at its most negative sample."""
+    k = np.asarray(k)
+    v = np.asarray(values).reshape(len(k), -1)
+    n = v.shape[0]
+    if n <= 2 * width:
+        kk, rr = np.nonzero(v < -POSITIVITY_TOL)
+        return k[kk], v[kk, rr]
+    blocks, c, runs = _runs(v, width)
+    lo = np.minimum(blocks.argmin(axis=1) + (np.arange(runs) * c)[:, None], n - 1)  # (runs, r)
+    vals = np.take_along_axis(v, lo, axis=0)
+    sel = vals < -POSITIVITY_TOL
+    return k[lo[sel]], vals[sel]
+
+
+def _line(ax: "Axes", k: np.ndarray, values: np.ndarray, *args, **kw) -> None:
+    kk, vv = envelope(k, values)
+    ax.plot(kk, vv, *args, **kw)
+
+
+def _mark_negative(ax: "Axes", k: np.ndarray, values: np.ndarray) -> int:
+    """Shade y < 0 and cross the negative entries (see the module docstring); returns how many
+    entries are negative."""
     ax.axhspan(min(ax.get_ylim()[0], -1e-9), 0, color="red", alpha=0.06, lw=0)
     ax.axhline(0, color="k", lw=0.6)
     v = values.reshape(len(values), -1)
-    kk, _ = np.nonzero(v < -POSITIVITY_TOL)
-    if kk.size:
-        ax.plot(k[kk], v[v < -POSITIVITY_TOL], "x", color="red", ms=4, label="negative entry")
-    return int(kk.size)
+    count = int(np.count_nonzero(v < -POSITIVITY_TOL))
+    if count:
+        mk, mv = negative_marks(k, v)
+        ax.plot(mk, mv, "x", color="red", ms=4, label="negative entry")
+    return count
 
 
-def _components(ax, k: np.ndarray, values: np.ndarray, name: str) -> int:
+def _components(ax: "Axes", k: np.ndarray, values: np.ndarray, name: str) -> int:
     """One line per component of a (T+1, n) signal, negative entries marked; returns how many."""
     for r in range(values.shape[1]):
-        ax.plot(k, values[:, r], label=f"{name},{r + 1}")
+        _line(ax, k, values[:, r], label=f"{name},{r + 1}")
     return _mark_negative(ax, k, values)
 
 
+def _first(a: np.ndarray, n: int) -> np.ndarray:
+    """The first component of a (possibly squeezed) (n, q) signal."""
+    return a.reshape(n, -1)[:, 0]
+
+
+def _new_figure() -> tuple["Figure", "Axes"]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(**_MARGINS)
+    return fig, fig.add_subplot()
+
+
+def _focus(traj: Trajectory, focus: int | None) -> int:
+    ids = sorted(traj.followers)
+    return focus if focus in traj.followers else (2 if 2 in traj.followers else ids[0])
+
+
+def _drawers(traj: Trajectory, title: str, fid: int) -> dict[str, Callable[["Axes"], None]]:
+    k = traj.k
+    n = len(k)
+    ids = sorted(traj.followers)
+    fol = traj.followers
+
+    def observer_error(ax: "Axes") -> None:
+        ax.set_yscale("log")
+        for i in ids:
+            err = derived.observer_error(traj.x0, fol[i].w)
+            _line(ax, k, np.maximum(err, 1e-300), label=f"follower {i}")
+        ax.set(xlabel="step k", ylabel="||x0 - w_i||", title=f"{title} observer errors (Fig. 2a)")
+
+    def observer_state(ax: "Axes") -> None:
+        _components(ax, k, fol[fid].w, f"w_{fid}")
+        ax.set(xlabel="step k", ylabel=f"w_{fid}(k)", title=f"{title} observer state of follower {fid} (Fig. 2b)")
+
+    def tracking_error(ax: "Axes") -> None:
+        for i in ids:
+            _line(ax, k, _first(fol[i].e, n), label=f"e_{i}")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set(xlabel="step k", ylabel="e_i(k) = y_i - y0", title=f"{title} tracking errors (Fig. 3)")
+
+    def plant_state(ax: "Axes") -> None:
+        nneg = _components(ax, k, fol[fid].x, f"x_{fid}")
+        ax.set(xlabel="step k", ylabel=f"x_{fid}(k)",
+               title=f"{title} state of follower {fid} (Fig. 4)" + (f": {nneg} negative entries" if nneg else ""))
+
+    def outputs(ax: "Axes") -> None:
+        _line(ax, k, _first(traj.y0, n), "k--", lw=2, label="leader y0")
+        for i in ids:
+            _line(ax, k, _first(fol[i].y, n), label=f"y_{i}")
+        ax.set(xlabel="step k", ylabel="output", title=f"{title} outputs")
+
+    def min_state(ax: "Axes") -> None:
+        min_x = {i: derived.min_entry(fol[i].x) for i in ids}
+        for i in ids:
+            _line(ax, k, min_x[i], label=f"follower {i}")
+        _mark_negative(ax, k, np.stack([min_x[i] for i in ids], axis=1))
+        ax.set(xlabel="step k", ylabel="min_r x_i,r(k)", title=f"{title} smallest state entry (positivity)")
+
+    return {"observer_error": observer_error, "observer_state": observer_state, "tracking_error": tracking_error,
+            "plant_state": plant_state, "outputs": outputs, "min_state": min_state}
+
+
+def make_figures(traj: Trajectory, title: str = "", focus: int | None = None,
+                 names: tuple[str, ...] = NAMES) -> dict[str, "Figure"]:
+    """The figures by name (in ``names`` order), as matplotlib Figures. ``focus``: the follower whose
+    w and x are plotted (default 2 as in the paper, else the first)."""
+    unknown = [n for n in names if n not in NAMES]
+    if unknown:
+        raise ValueError(f"unknown figure {unknown[0]!r} (figures: {', '.join(NAMES)})")
+    draw = _drawers(traj, title, _focus(traj, focus))
+    out = {}
+    for name in names:
+        fig, ax = _new_figure()
+        draw[name](ax)
+        ax.legend(fontsize=8)
+        out[name] = fig
+    return out
+
+
 def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None) -> list[Path]:
-    """Write the figures into ``out_dir`` (created); returns the paths. ``focus``: the follower
-    whose w and x are plotted (default 2 as in the paper, else the first)."""
-    plt = _plt()
+    """Write the figures into ``out_dir`` (created) as ``<name>.png``; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    k = traj.k
-    ids = sorted(traj.followers)
-    fid = focus if focus in traj.followers else (2 if 2 in traj.followers else ids[0])
     paths: list[Path] = []
-
-    def save(fig, name: str) -> None:
-        fig.tight_layout()
-        p = out / name
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+    for name, fig in make_figures(traj, title, focus).items():
+        p = out / f"{name}.png"
+        fig.savefig(p, dpi=DPI)
         paths.append(p)
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i in ids:
-        err = np.linalg.norm(traj.x0 - traj.followers[i].w, axis=1)
-        ax.semilogy(k, np.maximum(err, 1e-300), label=f"follower {i}")
-    ax.set(xlabel="step k", ylabel="||x0 - w_i||", title=f"{title} observer errors (Fig. 2a)")
-    ax.legend(fontsize=8)
-    save(fig, "observer_error.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    _components(ax, k, traj.followers[fid].w, f"w_{fid}")
-    ax.set(xlabel="step k", ylabel=f"w_{fid}(k)", title=f"{title} observer state of follower {fid} (Fig. 2b)")
-    ax.legend(fontsize=8)
-    save(fig, "observer_state.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i in ids:
-        ax.plot(k, traj.followers[i].e.reshape(len(k), -1)[:, 0], label=f"e_{i}")
-    ax.axhline(0, color="k", lw=0.6)
-    ax.set(xlabel="step k", ylabel="e_i(k) = y_i - y0", title=f"{title} tracking errors (Fig. 3)")
-    ax.legend(fontsize=8)
-    save(fig, "tracking_error.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    nneg = _components(ax, k, traj.followers[fid].x, f"x_{fid}")
-    ax.set(xlabel="step k", ylabel=f"x_{fid}(k)",
-           title=f"{title} state of follower {fid} (Fig. 4)" + (f": {nneg} negative entries" if nneg else ""))
-    ax.legend(fontsize=8)
-    save(fig, "plant_state.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(k, traj.y0.reshape(len(k), -1)[:, 0], "k--", lw=2, label="leader y0")
-    for i in ids:
-        ax.plot(k, traj.followers[i].y.reshape(len(k), -1)[:, 0], label=f"y_{i}")
-    ax.set(xlabel="step k", ylabel="output", title=f"{title} outputs")
-    ax.legend(fontsize=8)
-    save(fig, "outputs.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i in ids:
-        ax.plot(k, traj.followers[i].x.min(axis=1), label=f"follower {i}")
-    _mark_negative(ax, k, np.stack([traj.followers[i].x.min(axis=1) for i in ids], axis=1))
-    ax.set(xlabel="step k", ylabel="min_r x_i,r(k)", title=f"{title} smallest state entry (positivity)")
-    ax.legend(fontsize=8)
-    save(fig, "min_state.png")
     return paths

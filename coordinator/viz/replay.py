@@ -16,15 +16,24 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from poscon.coordinator.viz.encoding import NO_GRAPH
 from poscon.shared.errors import ScenarioError
+from poscon.shared.record.rows import NO_INPUT, Shapes
+from poscon.shared.record.trajectory import Trajectory
+
+
+REPLAY_BATCH = 256
+"""Steps per ``log_block`` call when not paced: a recorder's batch, not a whole record at once."""
+WAIT_POLL = 0.01
+"""Seconds between looks at the sink's backlog while replay waits for its outputs."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from poscon.coordinator.viz.sink import add_rerun_args
+    from poscon.coordinator.viz.options import add_rerun_args
 
     p = argparse.ArgumentParser(prog="poscon replay", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -35,38 +44,61 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def step_inputs(traj: Any) -> list[tuple[int, int | None, np.ndarray, dict[int, dict[str, Any]]]]:
-    """The ``RerunSink.log_step`` arguments of every step k = 0..T of a ``Trajectory``.
+class RecordRows(NamedTuple):
+    """A trajectory as a recorder hands it to ``RerunSink.log_block``."""
 
-    Scalar signals, stored 1-D in ``trajectory.npz``, are given back their vector axis:
-    y (T+1,) -> (T+1, 1), u (T,) -> (T, 1). u and sigma are None at the final step T.
-    """
-    T = len(traj.k) - 1
-    fol = {}
+    sigma: np.ndarray
+    """(T+1,) graph index of step k, ``NO_GRAPH`` for step T."""
+    x0: np.ndarray
+    """(T+1, n0)."""
+    rows: dict[int, np.ndarray]
+    """follower id -> (T+1, width) in the ``record.rows`` layout; u of step T is NaN."""
+
+
+def record_rows(traj: Trajectory, shapes: Shapes) -> RecordRows:
+    """The rows a run's followers filed, packed again from a ``Trajectory``'s arrays.
+
+    Scalar signals, stored 1-D in ``trajectory.npz``, are given back their vector axis; u gets
+    the NaN row of step T. Raises ``ScenarioError`` if the arrays do not fit the scenario's layout."""
+    T = traj.steps
+    if set(traj.followers) != set(shapes.followers):
+        raise ScenarioError("trajectory.npz", f"followers {sorted(traj.followers)} are not the scenario's "
+                                              f"{sorted(shapes.followers)}")
+    rows = {}
     for fid, f in traj.followers.items():
-        fol[fid] = (np.asarray(f.x), np.asarray(f.w), np.asarray(f.y).reshape(T + 1, -1),
-                    None if f.eta is None else np.asarray(f.eta), np.asarray(f.u).reshape(T, -1))
-    out = []
-    for r in range(T + 1):
-        d = {fid: {"x": x[r], "w": w[r], "y": y[r], "eta": None if eta is None else eta[r],
-                   "u": u[r] if r < T else None}
-             for fid, (x, w, y, eta, u) in fol.items()}
-        out.append((int(traj.k[r]), int(traj.sigma[r]) if r < T else None, np.asarray(traj.x0[r]), d))
-    return out
+        u = np.asarray(f.u, dtype=np.float64).reshape(T, -1)
+        u = np.concatenate([u, np.full((1, u.shape[1]), NO_INPUT)])
+        eta = None if f.eta is None else np.asarray(f.eta)
+        rows[fid] = np.concatenate(shapes.row_parts(np.asarray(f.w), np.asarray(f.x), eta,
+                                                    np.asarray(f.y).reshape(T + 1, -1), u), axis=-1)
+        if rows[fid].shape != (T + 1, shapes.row_width(fid)):
+            raise ScenarioError("trajectory.npz", f"follower {fid}: rows of shape {rows[fid].shape} do not fit "
+                                                  f"the scenario, which needs {(T + 1, shapes.row_width(fid))}")
+    sigma = np.append(np.asarray(traj.sigma, dtype=np.int64)[:T], NO_GRAPH)
+    return RecordRows(sigma=sigma, x0=np.asarray(traj.x0, dtype=np.float64), rows=rows)
 
 
-def replay(sink: Any, traj: Any, rate: float | None = None) -> int:
-    """Feed every step of ``traj`` to ``sink`` (paced at ``rate`` steps/s if given). Returns T + 1."""
-    steps = step_inputs(traj)
+def replay(sink: Any, rec: RecordRows, rate: float | None = None) -> int:
+    """Feed every step to ``sink.log_block``: one step per call paced at ``rate`` steps/s if
+    given, else batches as fast as the sink's outputs take them. Unlike a run, a replay may wait
+    for its outputs, so that none drops a block. Returns the number of steps, T + 1."""
+    n = len(rec.sigma)
+    batch = 1 if rate else min(REPLAY_BATCH, sink.opts.block_steps)
+    # a call of <= block_steps steps hands off at most one full block, and the ticker at most one
+    # more before the next look: two places must be free in every output's queue
+    room = max(0, sink.opts.max_pending - 2)
     t0 = time.monotonic()
     pause = threading.Event()  # never set: waits are pacing, interruptible by Ctrl-C
-    for j, (k, sigma, x0, d) in enumerate(steps):
+    for a in range(0, n, batch):
         if rate:
-            wait = t0 + j / rate - time.monotonic()
+            wait = t0 + a / rate - time.monotonic()
             if wait > 0:
                 pause.wait(wait)
-        sink.log_step(k, sigma, x0, d)
-    return len(steps)
+        while sink.backlog() > room:
+            pause.wait(WAIT_POLL)
+        b = min(n, a + batch)
+        sink.log_block(a, rec.sigma[a:b], rec.x0[a:b], {fid: r[a:b] for fid, r in rec.rows.items()})
+    return n
 
 
 def _metadata(run_dir: Path, sc: Any, traj: Any) -> dict[str, Any]:
@@ -89,11 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rate is not None and not args.rate > 0:
         raise ScenarioError("--rate", f"must be > 0 steps/s, found {args.rate}")
 
-    from poscon.shared.record.trajectory import read_run_dir
+    from poscon.shared.record.rundir import read_run_dir
 
     from poscon.shared.cli.exits import EXIT_FAILED
 
-    from poscon.coordinator.viz.sink import RerunSink, options_from_args, viewer_listening
+    from poscon.coordinator.viz.channel import viewer_listening
+    from poscon.coordinator.viz.options import options_from_args
+    from poscon.coordinator.viz.sink import RerunSink
 
     run_dir: Path = args.run_dir
     sc, design, traj = read_run_dir(run_dir)
@@ -107,11 +141,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"poscon replay: no Rerun viewer is listening at {opts.url}: start one with `rerun` "
               "(or use --rerun spawn, --rerun serve-web or --rerun save)", file=sys.stderr)
         return EXIT_FAILED
+    rec = record_rows(traj, Shapes.of(sc))  # a record that does not fit: exit 2 before any output opens
     sink = RerunSink(opts, sc, design, _metadata(run_dir, sc, traj))
     try:
-        n = replay(sink, traj, args.rate)
+        n = replay(sink, rec, args.rate)
     finally:
         sink.close()
+    failed = sink.failures()
+    for line in failed:
+        print(f"poscon replay: Rerun output failed: {line}", file=sys.stderr)
+    if failed:
+        return EXIT_FAILED
     where = ", ".join(f"{m} -> {opts.save_path}" if m == "save" else
                       (f"{m} -> {opts.url}" if m == "connect" else m) for m in opts.modes)
     print(f"poscon replay: {n} steps of {sc.name} streamed ({where})")

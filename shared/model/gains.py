@@ -13,14 +13,15 @@ solvers (scipy, cvxpy) that ``design`` needs to compute it.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from poscon.shared import atomic
 from poscon.shared.errors import ScenarioError
+from poscon.shared.model import fields
 from poscon.shared.model.scenario import Scenario
 
 
@@ -73,32 +74,16 @@ def design_to_dict(d: Design) -> dict[str, Any]:
     }
 
 
-def write_design(d: Design, path: Path) -> None:
+def write_design(d: Design, path: str | Path) -> None:
     """Write atomically: a reader never sees half a file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(design_to_dict(d), indent=2) + "\n", encoding="utf-8")
-    tmp.replace(path)
-
-
-def _mat(where: str, v: Any, shape: tuple[int, int]) -> np.ndarray:
-    try:
-        a = np.array(v, dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(where, "expected a matrix of numbers") from None
-    if a.shape != shape:
-        raise ScenarioError(where, f"expected shape {shape} but found {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ScenarioError(where, "has a non-finite entry")
-    return a
+    atomic.write_json(path, design_to_dict(d))
 
 
 def design_from_dict(data: Any, sc: Scenario, source: str = "design.json") -> Design:
     """Validate a design against the scenario's shapes."""
     if not isinstance(data, dict) or "mu" not in data or "followers" not in data:
         raise ScenarioError(source, "expected an object with \"mu\" and \"followers\"")
-    mu = data["mu"]
-    if isinstance(mu, bool) or not isinstance(mu, (int, float)) or not math.isfinite(mu) or mu <= 0:
-        raise ScenarioError(f"{source}: mu", f"must be a positive number, found {mu!r}")
+    mu = fields.positive(f"{source}: mu", data["mu"])
     fl = data["followers"]
     if not isinstance(fl, dict):
         raise ScenarioError(f"{source}: followers", "expected an object keyed by follower id")
@@ -111,11 +96,11 @@ def design_from_dict(data: Any, sc: Scenario, source: str = "design.json") -> De
             raise ScenarioError(where, "missing")
         out[f.id] = FollowerGains(
             id=f.id,
-            K1=_mat(f"{where}: K1", g.get("K1"), (f.m, f.n)),
-            K2=_mat(f"{where}: K2", g.get("K2"), (f.m, n0)),
-            K3=_mat(f"{where}: K3", g.get("K3"), (f.n, f.q)),
-            X=_mat(f"{where}: X", g.get("X"), (f.n, n0)),
-            U=_mat(f"{where}: U", g.get("U"), (f.m, n0)),
+            K1=fields.matrix(f"{where}: K1", g.get("K1"), (f.m, f.n)),
+            K2=fields.matrix(f"{where}: K2", g.get("K2"), (f.m, n0)),
+            K3=fields.matrix(f"{where}: K3", g.get("K3"), (f.n, f.q)),
+            X=fields.matrix(f"{where}: X", g.get("X"), (f.n, n0)),
+            U=fields.matrix(f"{where}: U", g.get("U"), (f.m, n0)),
             source=str(g.get("source", "designed")),
         )
     extra = sorted(set(fl) - {str(f.id) for f in sc.followers})
@@ -123,10 +108,10 @@ def design_from_dict(data: Any, sc: Scenario, source: str = "design.json") -> De
         raise ScenarioError(f"{source}: followers", f"unknown follower {extra[0]!r}")
     P0 = None
     if data.get("P0") is not None:
-        P0 = _mat(f"{source}: P0", [data["P0"]], (1, n0))[0]
+        P0 = fields.vector(f"{source}: P0", data["P0"], n0)
         if (P0 <= 0).any():
             raise ScenarioError(f"{source}: P0", "must be positive")
-    return Design(mu=float(mu), followers=out, method=str(data.get("method", "lp")),
+    return Design(mu=mu, followers=out, method=str(data.get("method", "lp")),
                   controller=str(data.get("controller", sc.controller)), P0=P0)
 
 

@@ -38,11 +38,6 @@ def matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.matvec(M, x)
 
 
-def output(C: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """y = C x: C (G, q, n), x (G, n) -> (G, q)."""
-    return matvec(C, x)
-
-
 def plant_step(fb: "FollowerBatch", output_feedback: bool, x: np.ndarray, eta: np.ndarray,
                u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(x(k+1), eta(k+1)): the plant and, under output feedback, the local observer.
@@ -134,7 +129,7 @@ class FollowerBatch:
 
 class StepOut(NamedTuple):
     """What one step emits at time k (before advancing). A NamedTuple: built once per step by
-    every agent, where a frozen dataclass's ``__init__`` costs several times more."""
+    every agent, and cheaper to build than a frozen dataclass."""
 
     y: np.ndarray  # (G, q)
     u: np.ndarray  # (G, m)

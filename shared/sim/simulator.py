@@ -5,22 +5,39 @@ It calls the same ``laws`` functions as the agent processes, batched: followers 
 runs for all N followers at once (every w_i has the leader's size n0). The consensus term gathers
 neighbours slot by slot in ``graphs.neighbours`` order, so each follower's sum is formed in the
 same order as in its agent process, with O(edges) work per step.
+
+Under a fault realization (``model.fault_realization``) step k with sigma(k) = p sums, for follower
+i, only the in-neighbours of graph p whose link is used at k, in the same order (the distributed
+follower drops them from its list and keeps the order, so it gets the same bits); a delayed link
+j -> i reads w_j(k - d) (x0(k - d) for the leader) from a ring of the last MAX_DELAY + 1 states; an
+absent follower holds x, eta and w (its links are dropped) and its recorded u is NaN.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
-from poscon.shared.sim import laws
+from poscon.shared.errors import ScenarioError
+from poscon.shared.model.fault_realization import FaultRealization, graph_link_rows
+from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.gains import Design
-from poscon.shared.model.graphs import neighbour_lists
+from poscon.shared.model.graphs import NeighbourTable, neighbour_table
+from poscon.shared.model.scenario import Scenario
+from poscon.shared.model.seeded import initial_states, switching_signal
+from poscon.shared.record import derived
+from poscon.shared.record.derived import POSITIVITY_TOL
 from poscon.shared.record.trajectory import FollowerTrace, Trajectory, squeeze1
-from poscon.shared.model.scenario import Scenario, initial_states, switching_signal
+from poscon.shared.sim import laws
 
 Progress = Callable[[int, int], None]
+
+TABLE_CACHE = 512
+"""Neighbour tables of effective graphs kept (by graph and dropped links): a drop window or a crash
+repeats its pattern step after step; random losses rarely do, so the cache is bounded."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,33 +48,6 @@ class _Group:
     fb: laws.FollowerBatch
 
 
-@dataclass(frozen=True, eq=False)
-class NeighbourTable:
-    """In-neighbour lists of one graph, laid out for ``laws.consensus_term``.
-
-    Followers are visited in ``perm`` order (non-increasing neighbour count); slot s lists, for the
-    first len(slots[s]) of them, the row of their s-th neighbour in [x0; w_1; ..; w_N]."""
-
-    perm: np.ndarray           # (N,) positions on the follower axis, by non-increasing degree
-    inverse: np.ndarray        # (N,) perm's inverse
-    flat: np.ndarray           # every slot's rows, slot after slot: one gather per step
-    bounds: tuple[int, ...]    # where each slot ends in ``flat``
-
-
-def neighbour_table(sc: Scenario, p: int, order: tuple[int, ...]) -> NeighbourTable:
-    """Rows in ``order`` (follower ids); row 0 of the gathered array is the leader."""
-    pos = {fid: r + 1 for r, fid in enumerate(order)}
-    pos[0] = 0
-    lists = neighbour_lists(sc.graphs[p], order)
-    rows = [[pos[j] for j in lists[fid]] for fid in order]
-    perm = np.array(sorted(range(len(rows)), key=lambda r: -len(rows[r])), dtype=np.int64)
-    D = len(rows[perm[0]]) if len(perm) else 0
-    slots = [np.array([rows[r][s] for r in perm if len(rows[r]) > s], dtype=np.int64) for s in range(D)]
-    flat = np.concatenate(slots) if slots else np.zeros(0, dtype=np.int64)
-    return NeighbourTable(perm=perm, inverse=np.argsort(perm), flat=flat,
-                          bounds=tuple(int(b) for b in np.cumsum([len(x) for x in slots])[:-1]))
-
-
 class Stepper:
     """The closed loop of all agents, advanced one step at a time.
 
@@ -65,7 +55,8 @@ class Stepper:
     using graph p. Between the two, ``x0``, ``w``, ``x[g]``, ``eta[g]``, ``y[g]``, ``u[g]`` hold step k.
     """
 
-    def __init__(self, sc: Scenario, design: Design, seed: int | None = None) -> None:
+    def __init__(self, sc: Scenario, design: Design, seed: int | None = None,
+                 faults: FaultRealization | None = None) -> None:
         self.sc, self.design = sc, design
         self.output_feedback = sc.controller == "output"
         self.A0 = np.ascontiguousarray(sc.leader.A)
@@ -93,21 +84,29 @@ class Stepper:
         self.w = np.zeros((sc.N, sc.leader.n))  # w_i(0) = 0
         self.order: tuple[int, ...] = tuple(i for g in self.groups for i in g.ids)
         """The global follower axis: ids grouped by shape."""
-        self.tables = [neighbour_table(sc, p, self.order) for p in range(len(sc.graphs))]
+        self.tables = [neighbour_table(g, self.order) for g in sc.graphs]
         self.y: list[np.ndarray] = [np.empty(0)] * len(self.groups)
         self.u: list[np.ndarray] = [np.empty(0)] * len(self.groups)
+        self.faults = None if faults is None else _Faulty(self, faults)
 
     def emit(self) -> None:
         for gi, g in enumerate(self.groups):
             out = laws.follower_emit(g.fb, self.output_feedback, self.x[gi], self.eta[gi], self.w[g.rows])
             self.y[gi], self.u[gi] = out.y, out.u
 
-    def advance(self, p: int) -> None:
-        t = self.tables[p]
+    def advance(self, p: int, k: int = 0) -> None:
+        """Every state from step k to k + 1 with graph p (k matters under a fault realization)."""
         everyone = np.concatenate([self.x0, self.w])
-        # np.take: several times faster than fancy indexing for row gathers
-        slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
+        if self.faults is None:
+            t = self.tables[p]
+            # np.take rather than fancy indexing: the faster row gather, on the hot path
+            slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
+        else:
+            t, slots = self.faults.slots(p, k, everyone)
         wv = laws.consensus_term(self.w.take(t.perm, axis=0), slots).take(t.inverse, axis=0)
+        held = () if self.faults is None else self.faults.absent(k)
+        if held:
+            x_prev, eta_prev, w_prev = list(self.x), list(self.eta), self.w
         w_next = np.empty_like(self.w)
         for gi, g in enumerate(self.groups):
             # the agents' step (laws.follower_advance), one group of equal shapes at a time
@@ -116,14 +115,157 @@ class Stepper:
                 laws.StepOut(self.y[gi], self.u[gi]), wv[g.rows])
         self.w = w_next
         self.x0 = laws.leader_step(self.A0, self.x0)
+        for gi, j, r in held:  # absent: the step just taken is undone for them (copies, same bits)
+            self.x[gi][j], self.eta[gi][j], self.w[r] = x_prev[gi][j], eta_prev[gi][j], w_prev[r]
+
+
+@dataclass(frozen=True, eq=False)
+class _KeptTable:
+    """The neighbour table of an effective graph, and where each link of the graph sits in it."""
+
+    table: NeighbourTable
+    flat_of_link: np.ndarray
+    """(L_p,) position in ``table.flat`` of each link of ``FaultRealization.links[p]``; -1: not used."""
+
+
+def kept_table(recv: np.ndarray, send: np.ndarray, kept: np.ndarray, N: int) -> _KeptTable:
+    """``graphs.neighbour_table`` of the links kept, vectorized (built per step under random losses).
+
+    recv (L,): each link's receiver on the follower axis; send (L,): its sender's row in [x0; w];
+    links in the order receiver, then sender id ascending (the leader first): ``neighbours`` order.
+    Followers are visited by non-increasing count, ties in axis order (a stable sort, as
+    ``neighbour_table``); slot s lists the s-th kept neighbour of each follower that has one."""
+    sel = np.flatnonzero(kept)
+    r = recv[sel]
+    count = np.bincount(r, minlength=N)
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    slot = np.arange(len(sel)) - first[r]
+    perm = np.argsort(-count, kind="stable")
+    rank = np.empty(N, dtype=np.int64)
+    rank[perm] = np.arange(N)
+    order = np.lexsort((rank[r], slot))
+    D = int(count.max()) if N else 0
+    flat_of_link = np.full(len(kept), -1, dtype=np.int64)
+    flat_of_link[sel[order]] = np.arange(len(order))
+    bounds = tuple(int(b) for b in np.cumsum(np.bincount(slot, minlength=D))[:-1])
+    return _KeptTable(NeighbourTable(perm=perm, inverse=rank, flat=send[sel[order]], bounds=bounds), flat_of_link)
+
+
+class _Faulty:
+    """A fault realization as the ``Stepper`` applies it: effective tables, delayed reads, holds."""
+
+    def __init__(self, st: Stepper, real: FaultRealization) -> None:
+        sc = st.sc
+        for p, g in enumerate(sc.graphs):
+            if not np.array_equal(real.links[p], graph_link_rows(g)):
+                raise ScenarioError("faults", f"the realization was made for other graphs (graph {g.name!r})")
+        self.real, self.N = real, sc.N
+        axis = {fid: r for r, fid in enumerate(st.order)}
+        row = {0: 0} | {fid: r + 1 for fid, r in axis.items()}
+        self.base = max(sc.ids) + 1
+        # per graph, links in realization order (sorted by (j, i)) and a permutation into
+        # neighbours order (by receiver, senders ascending): a stable sort by receiver
+        self.order, self.recv, self.send, self.codes = [], [], [], []
+        for L in real.links:
+            recv = np.array([axis[i] for i in L[:, 1].tolist()], dtype=np.int64)
+            by_recv = np.argsort(recv, kind="stable")
+            self.order.append(by_recv)
+            self.recv.append(recv[by_recv])
+            self.send.append(np.array([row[j] for j in L[by_recv, 0].tolist()], dtype=np.int64))
+            self.codes.append(L[:, 0] * self.base + L[:, 1])
+        self.where = {fid: (gi, j, g.rows.start + j) for gi, g in enumerate(st.groups)
+                      for j, fid in enumerate(g.ids)}
+        active = (np.diff(real.drop_offsets) > 0) | (np.diff(real.delay_offsets) > 0)
+        for _, start, stop in real.absent.tolist():
+            active[start:stop] = True
+        self.active = active
+        self.ring = np.empty((MAX_DELAY + 1, sc.N + 1, sc.leader.n)) if real.has_delays else None
+        """[x0; w] of the last MAX_DELAY + 1 steps, step k at k % (MAX_DELAY + 1)."""
+        self.cache: OrderedDict[tuple[int, bytes], _KeptTable] = OrderedDict()
+        self.tables = st.tables
+
+    def _table(self, p: int, k: int) -> _KeptTable:
+        dropped = self.real.dropped_positions(k)
+        key = (p, dropped.tobytes())
+        hit = self.cache.get(key)
+        if hit is not None:
+            self.cache.move_to_end(key)
+            return hit
+        kept = np.ones(len(self.real.links[p]), dtype=bool)
+        kept[dropped] = False
+        t = kept_table(self.recv[p], self.send[p], kept[self.order[p]], self.N)
+        # flat_of_link is over neighbours order: reindex it to the realization's link order
+        back = np.empty_like(t.flat_of_link)
+        back[self.order[p]] = t.flat_of_link
+        t = _KeptTable(t.table, back)
+        self.cache[key] = t
+        if len(self.cache) > TABLE_CACHE:
+            self.cache.popitem(last=False)
+        return t
+
+    def slots(self, p: int, k: int, everyone: np.ndarray) -> tuple[NeighbourTable, list[np.ndarray]]:
+        """The table of step k and its gathered slots: the rows of [x0; w](k) of the links used,
+        those of delayed links from the ring."""
+        if self.ring is not None:
+            self.ring[k % len(self.ring)] = everyone
+        if not self.active[k]:
+            t = self.tables[p]
+            return t, np.split(everyone.take(t.flat, axis=0), t.bounds)
+        kt = self._table(p, k)
+        t = kt.table
+        gathered = everyone.take(t.flat, axis=0)
+        delayed = self.real.delayed(k)
+        if len(delayed):
+            pos = np.searchsorted(self.codes[p], delayed[:, 0] * self.base + delayed[:, 1])
+            # the sender's row of each delayed link, read d steps back
+            at = kt.flat_of_link[pos]
+            gathered[at] = self.ring[(k - delayed[:, 2]) % len(self.ring), t.flat[at]]
+        return t, np.split(gathered, t.bounds)
+
+    def absent(self, k: int) -> list[tuple[int, int, int]]:
+        """(group, index in group, follower axis position) of each follower absent at step k."""
+        if not self.active[k] or not self.real.has_absence:
+            return []
+        return [self.where[int(i)] for i in self.real.absent_at(k).tolist()]
+
+
+def _steps(st: Stepper, sig: np.ndarray, progress: Progress | None) -> Iterator[int]:
+    """Runs the loop: yields k = 0..T (T = len(sig)) with ``st`` holding step k, emitted; after each
+    yield but the last, advances with graph sig[k]. ``progress(k, T)`` about every T/100 steps."""
+    T = len(sig)
+    every = max(1, T // 100)
+    for k in range(T + 1):
+        st.emit()
+        yield k
+        if k == T:
+            break
+        st.advance(int(sig[k]), k)
+        if progress is not None and (k % every == 0):
+            progress(k, T)
+    if progress is not None:
+        progress(T, T)
+
+
+def _check_faults(faults: FaultRealization | None, sig: np.ndarray) -> None:
+    if faults is None:
+        return
+    if faults.T != len(sig):
+        raise ScenarioError("faults", f"the realization covers {faults.T} steps, the run has {len(sig)}")
+    bad = np.flatnonzero(faults.sigma != sig)
+    if len(bad):
+        raise ScenarioError("faults", f"the realization was made for another switching signal (graph "
+                                      f"{faults.sigma[bad[0]]} at step {bad[0]}, the run uses {sig[bad[0]]})")
 
 
 def simulate(sc: Scenario, design: Design, steps: int | None = None, seed: int | None = None,
-             progress: Progress | None = None) -> Trajectory:
-    """Run the closed loop for ``steps`` (default ``sc.steps``) and record every signal."""
+             progress: Progress | None = None, faults: FaultRealization | None = None) -> Trajectory:
+    """Run the closed loop for ``steps`` (default ``sc.steps``) and record every signal; under
+    ``faults`` (a realization for this run's switching signal) as the module docstring says, the
+    realization's record form kept in ``Trajectory.faults``."""
     T = sc.steps if steps is None else steps
     sig = switching_signal(sc, T, seed)
-    st = Stepper(sc, design, seed)
+    _check_faults(faults, sig)
+    st = Stepper(sc, design, seed, faults)
     n0 = sc.leader.n
     X0 = np.empty((T + 1, n0))
     W = np.empty((T + 1, sc.N, n0))
@@ -131,9 +273,7 @@ def simulate(sc: Scenario, design: Design, steps: int | None = None, seed: int |
     ETA = [np.empty_like(a) for a in X] if st.output_feedback else None
     Y = [np.empty((T + 1, len(g.ids), g.fb.C.shape[1])) for g in st.groups]
     U = [np.empty((T, len(g.ids), g.fb.B.shape[2])) for g in st.groups]
-    every = max(1, T // 100)
-    for k in range(T + 1):
-        st.emit()
+    for k in _steps(st, sig, progress):
         X0[k] = st.x0[0]
         W[k] = st.w
         for gi in range(len(st.groups)):
@@ -143,26 +283,24 @@ def simulate(sc: Scenario, design: Design, steps: int | None = None, seed: int |
                 ETA[gi][k] = st.eta[gi]
             if k < T:
                 U[gi][k] = st.u[gi]
-        if k == T:
-            break
-        st.advance(int(sig[k]))
-        if progress is not None and (k % every == 0):
-            progress(k, T)
-    if progress is not None:
-        progress(T, T)
-    y0 = X0 @ sc.leader.C.T
+        if st.faults is not None and k < T:
+            for gi, j, _ in st.faults.absent(k):
+                U[gi][k, j] = np.nan  # absent: no input applied
+    y0 = derived.leader_output(sc.leader.C, X0)
     followers: dict[int, FollowerTrace] = {}
     row = {fid: r for r, fid in enumerate(st.order)}
     for gi, g in enumerate(st.groups):
         for j, fid in enumerate(g.ids):
             y = Y[gi][:, j]
             followers[fid] = FollowerTrace(
-                x=X[gi][:, j].copy(), w=W[:, row[fid]].copy(), y=squeeze1(y), e=squeeze1(y - y0),
+                x=X[gi][:, j].copy(), w=W[:, row[fid]].copy(), y=squeeze1(y),
+                e=squeeze1(derived.tracking_error(y, y0)),
                 u=squeeze1(U[gi][:, j].copy()), eta=None if ETA is None else ETA[gi][:, j].copy(),
             )
     return Trajectory(k=np.arange(T + 1), sigma=sig.copy(), x0=X0, y0=squeeze1(y0),
                       followers=dict(sorted(followers.items())),
-                      graph_names=tuple(g.name for g in sc.graphs), controller=sc.controller)
+                      graph_names=tuple(g.name for g in sc.graphs), controller=sc.controller,
+                      faults=None if faults is None else faults.arrays())
 
 
 @dataclass(frozen=True)
@@ -181,38 +319,32 @@ class RunStats:
 
 
 def run_stats(sc: Scenario, design: Design, steps: int | None = None, seed: int | None = None,
-              negative_tol: float = 1e-10, progress: Progress | None = None) -> RunStats:
-    """The same closed loop as ``simulate`` with O(N) memory: running minima and final errors."""
+              negative_tol: float = POSITIVITY_TOL, progress: Progress | None = None,
+              faults: FaultRealization | None = None) -> RunStats:
+    """The same closed loop as ``simulate`` (under ``faults`` too) with O(N) memory: running minima
+    and final errors."""
     T = sc.steps if steps is None else steps
     sig = switching_signal(sc, T, seed)
-    st = Stepper(sc, design, seed)
+    _check_faults(faults, sig)
+    st = Stepper(sc, design, seed, faults)
     N = sc.N
     first_neg = np.full(N, -1, dtype=np.int64)
     # running minima entry by entry (elementwise, cheap); reduced per follower once at the end
     min_x = [x.copy() for x in st.x]
     min_w = st.w.copy()
-    C0 = sc.leader.C
-    every = max(1, T // 100)
-    for k in range(T + 1):
-        st.emit()
+    for k in _steps(st, sig, progress):
         for gi, g in enumerate(st.groups):
             np.minimum(min_x[gi], st.x[gi], out=min_x[gi])
             if min_x[gi].min() < -negative_tol:  # rare: only then find who went negative first
                 fn = first_neg[g.rows]  # a view: writes go through
                 fn[(st.x[gi] < -negative_tol).any(axis=1) & (fn < 0)] = k
         np.minimum(min_w, st.w, out=min_w)
-        if k == T:
-            break
-        st.advance(int(sig[k]))
-        if progress is not None and (k % every == 0):
-            progress(k, T)
     min_state = np.empty(N)
-    for gi, g in enumerate(st.groups):
-        min_state[g.rows] = min_x[gi].min(axis=1)
-    min_w = min_w.min(axis=1)
-    y0 = laws.output(C0, st.x0)[0]
+    y0 = derived.leader_output(sc.leader.C, st.x0[0])
     err = np.empty(N)
     for gi, g in enumerate(st.groups):
-        err[g.rows] = np.abs(st.y[gi] - y0).max(axis=1)
-    return RunStats(ids=st.order, min_state=min_state, first_negative_step=first_neg, min_observer_entry=min_w,
-                    final_abs_error=err, final_observer_error=np.linalg.norm(st.x0 - st.w, axis=1), steps=T)
+        min_state[g.rows] = derived.min_entry(min_x[gi])
+        err[g.rows] = np.abs(derived.tracking_error(st.y[gi], y0)).max(axis=1)
+    return RunStats(ids=st.order, min_state=min_state, first_negative_step=first_neg,
+                    min_observer_entry=derived.min_entry(min_w), final_abs_error=err,
+                    final_observer_error=derived.observer_error(st.x0, st.w), steps=T)

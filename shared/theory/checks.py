@@ -1,6 +1,6 @@
 """Every hypothesis of the paper, checked numerically, as typed frozen results.
 
-``run_checks(sc, design=None)`` returns a :class:`CheckReport`; CHECKS.md lists every check id,
+``run_checks(sc, design=None)`` returns a :class:`CheckReport`; README "Checks" lists every check id,
 what it computes, its ``value`` and when it passes. Which gains are audited: the design passed in
 (e.g. ``--design FILE``), else the scenario's given K1/K3 where it has them, designed ones
 otherwise (``resolve_design`` with best-effort gains for followers that cannot be designed, so a
@@ -14,21 +14,21 @@ Farkas certificate, but does not make the report fail.
 
 from __future__ import annotations
 
+import html
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order, connected_components
-
 from poscon.shared.theory.copositive import common_linear_copositive, describe_certificate, observer_modes
-from poscon.shared.theory.design import ModelCache, resolve_design
+from poscon.shared.theory.design import ModelCache, resolve_design, verify_gains
 from poscon.shared.errors import SolverError
 from poscon.shared.model.gains import Design
-from poscon.shared.model.graphs import Assumption2Structure
+from poscon.shared.model.graphs import assumption2_sparse
+from poscon.shared.model.load import builtin_names
 from poscon.shared.theory.lyapunov import assumption1, common_quadratic
-from poscon.shared.model.scenario import Graph, Scenario
+from poscon.shared.theory.regulator import residual as regulator_residual
+from poscon.shared.model.scenario import Scenario
 from poscon.shared.theory.stepsize import MuBounds, contraction_factor, scenario_mu
 from poscon.shared.theory.tolerances import COPOSITIVE_MAX_DIM, NONNEG_TOL, REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
 
@@ -43,7 +43,7 @@ class CheckResult:
     """Graph name for per-graph checks."""
     passed: bool
     value: float | None
-    """The evidence (see CHECKS.md per id); None when there is no finite number."""
+    """The evidence (README "Checks", per id); None when there is no finite number."""
     detail: str
     required: bool = True
     """False for informational checks, which do not affect ``CheckReport.ok``."""
@@ -70,8 +70,22 @@ def _num(v: float | None) -> float | None:
     return v if math.isfinite(v) else None
 
 
+REPR_FAILURES = 10
+"""Failures listed by ``repr(report)``; the rest are counted."""
+
+
+def _who(agent: int | None) -> str:
+    return "" if agent is None else ("leader" if agent == 0 else f"f{agent}")
+
+
 @dataclass(frozen=True)
 class CheckReport:
+    """The verdict on a scenario: one :class:`CheckResult` per check, in a fixed order.
+
+    Iterable (``for c in report``) and sized; ``ok`` and ``failed()`` count required checks only
+    (informational ones never fail a report). ``str()`` is the terminal table, ``repr()`` one line
+    per failure, ``_repr_html_()`` the table for notebooks, ``to_dict()`` the ``--json`` object."""
+
     scenario: str
     checks: tuple[CheckResult, ...]
     mu: MuReport
@@ -82,11 +96,18 @@ class CheckReport:
     def ok(self) -> bool:
         return all(c.passed for c in self.checks if c.required)
 
-    @property
     def failed(self) -> tuple[CheckResult, ...]:
+        """The required checks that did not pass, in report order."""
         return tuple(c for c in self.checks if c.required and not c.passed)
 
-    def to_json(self) -> dict[str, Any]:
+    def __iter__(self) -> Iterator[CheckResult]:
+        return iter(self.checks)
+
+    def __len__(self) -> int:
+        return len(self.checks)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``poscon check --json`` object (strict JSON: non-finite values become None)."""
         return {
             "scenario": self.scenario,
             "ok": self.ok,
@@ -100,54 +121,67 @@ class CheckReport:
                    "convergence_bound": _num(self.mu.convergence_bound)},
         }
 
-    def format_table(self) -> str:
+    to_json = to_dict  # the name the run record's writers use
+
+    def _rows(self) -> list[tuple[str, str, str, str, str, str]]:
+        """(status, id, agent, graph, value, detail) as the table shows them."""
         rows = []
         for c in self.checks:
             status = "pass" if c.passed else ("FAIL" if c.required else "info")
-            who = "" if c.agent is None else ("leader" if c.agent == 0 else f"f{c.agent}")
+            who = _who(c.agent)
             val = "-" if _num(c.value) is None else f"{c.value:.6g}"
             rows.append((status, c.id, who, c.graph or "", val, c.detail))
+        return rows
+
+    def _mu_line(self) -> str:
+        m = self.mu
+        return (f"mu = {m.value:.6g}: paper bound 1/(N+1) = {m.paper_bound:.6g}, nonnegativity bound "
+                f"{m.nonnegativity_bound:.6g}, convergence bound 2/lambda_bar = {m.convergence_bound:.6g}, "
+                f"auto {m.auto:.6g}, contraction max|1 - mu lambda| = {m.contraction:.6g}")
+
+    def _verdict(self) -> str:
+        nfail = len(self.failed())
+        return (f"{'OK' if self.ok else 'FAILED'}: {len(self.checks) - nfail} of {len(self.checks)} checks "
+                f"passed or informational, {nfail} failed")
+
+    def format_table(self) -> str:
+        rows = self._rows()
         w = [max(len(r[k]) for r in rows + [("", "check", "agent", "graph", "value", "")]) for k in range(5)]
         head = f"{'':<{w[0]}}  {'check':<{w[1]}}  {'agent':<{w[2]}}  {'graph':<{w[3]}}  {'value':>{w[4]}}  detail"
         lines = [f"scenario {self.scenario}: gains audited: {self.gains_from}", head]
         lines += [f"{r[0]:<{w[0]}}  {r[1]:<{w[1]}}  {r[2]:<{w[2]}}  {r[3]:<{w[3]}}  {r[4]:>{w[4]}}  {r[5]}" for r in rows]
-        m = self.mu
-        lines.append(f"mu = {m.value:.6g}: paper bound 1/(N+1) = {m.paper_bound:.6g}, nonnegativity bound "
-                     f"{m.nonnegativity_bound:.6g}, convergence bound 2/lambda_bar = {m.convergence_bound:.6g}, "
-                     f"auto {m.auto:.6g}, contraction max|1 - mu lambda| = {m.contraction:.6g}")
-        nfail = len(self.failed)
-        lines.append(f"{'OK' if self.ok else 'FAILED'}: {len(self.checks) - nfail} of {len(self.checks)} checks "
-                     f"passed or informational, {nfail} failed")
+        lines.append(self._mu_line())
+        lines.append(self._verdict())
         return "\n".join(lines)
+
+    __str__ = format_table
+
+    def __repr__(self) -> str:
+        bad = self.failed()
+        lines = [f"<CheckReport {self.scenario}: {self._verdict()}>"]
+        lines += [f"  FAIL {' '.join(filter(None, (c.id, _who(c.agent), c.graph)))}: {c.detail}"
+                  for c in bad[:REPR_FAILURES]]
+        if len(bad) > REPR_FAILURES:
+            lines.append(f"  ... {len(bad) - REPR_FAILURES} more (print(report) shows every check)")
+        return "\n".join(lines)
+
+    def _repr_html_(self) -> str:
+        """The table for notebooks: every value HTML-escaped, failures in bold."""
+        colour = {"pass": "#1a7f37", "FAIL": "#cf222e", "info": "#6e7781"}
+        cells = "".join(
+            f"<tr><td style='color:{colour[r[0]]}'>{'<b>FAIL</b>' if r[0] == 'FAIL' else r[0]}</td>"
+            + "".join(f"<td>{html.escape(v)}</td>" for v in r[1:5])
+            + f"<td style='text-align:left'>{html.escape(r[5])}</td></tr>"
+            for r in self._rows())
+        head = "".join(f"<th>{h}</th>" for h in ("", "check", "agent", "graph", "value", "detail"))
+        return (f"<p><b>scenario {html.escape(self.scenario)}</b>: gains audited: {html.escape(self.gains_from)}</p>"
+                f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>"
+                f"<p>{html.escape(self._mu_line())}<br><b>{html.escape(self._verdict())}</b></p>")
 
 
 def _fmt(M: np.ndarray, digits: int = 4) -> str:
     return np.array2string(np.asarray(M, float) + 0.0, precision=digits, suppress_small=True,
                            separator=", ", max_line_width=10_000).replace("\n", "")
-
-
-def assumption2_sparse(g: Graph, ids: tuple[int, ...]) -> Assumption2Structure:
-    """Assumption 2 for one graph with scipy.sparse.csgraph (graphs.assumption2 is dense in N)."""
-    pos = {fid: r for r, fid in enumerate(ids)}
-    N = len(ids)
-    s = np.array([pos[a] for a, _ in g.arcs], dtype=np.int64)
-    r = np.array([pos[b] for _, b in g.arcs], dtype=np.int64)
-    F = sp.csr_matrix((np.ones(len(s)), (s, r)), shape=(N, N))  # F[s, r]: s -> r
-    arcs = set(g.arcs)
-    one_way = tuple(sorted(a for a in arcs if (a[1], a[0]) not in arcs))
-    ncomp, _ = connected_components(F, directed=True, connection="strong")
-    ucomp, _ = connected_components(F, directed=False)
-    # the leader is node N, with arcs to its followers
-    lead = np.array([pos[i] for i in g.leader], dtype=np.int64)
-    G = sp.csr_matrix((np.ones(len(s) + len(lead)), (np.concatenate([s, np.full(len(lead), N)]),
-                                                     np.concatenate([r, lead]))), shape=(N + 1, N + 1))
-    reached = breadth_first_order(G, N, directed=True, return_predecessors=False)
-    seen = np.zeros(N + 1, bool)
-    seen[reached] = True
-    unreachable = tuple(ids[k] for k in range(N) if not seen[k])
-    return Assumption2Structure(rooted_spanning_tree=not unreachable, unreachable=unreachable,
-                             bidirected=not one_way, one_way=one_way, strongly_connected=ncomp == 1 or N <= 1,
-                             components=int(ucomp))
 
 
 def _stab_detail(st, what: str, pair: str) -> str:
@@ -260,7 +294,7 @@ def run_checks(sc: Scenario, design: Design | None = None, design_source: str = 
         add(CheckResult("gains.K2_nonnegative", f.id, None, is_nonneg(g.K2), float(g.K2.min()),
                         f"K2 = U - K1 X = {_fmt(g.K2)}"))
         if from_file:
-            res = float(np.linalg.norm(A @ g.X + B @ g.U - g.X @ A0) + np.linalg.norm(C @ g.X - C0))
+            res = regulator_residual(A, B, C, A0, C0, g.X, g.U)
             okx = res <= REGULATOR_TOL * max(1.0, float(np.abs(A).max())) and is_nonneg(g.X) and is_nonneg(g.U)
             add(CheckResult("gains.regulator", f.id, None, okx, res,
                             f"the design's X, U: residual {res:.3g}, min X {g.X.min():.4g}, min U {g.U.min():.4g}"))
@@ -307,3 +341,30 @@ def run_checks(sc: Scenario, design: Design | None = None, design_source: str = 
     mr = MuReport(value=mu, paper_bound=pb, nonnegativity_bound=nb, convergence_bound=cb, auto=bounds.auto,
                   contraction=contraction, lambda_min=bounds.lambda_min, lambda_max=bounds.lambda_max)
     return CheckReport(scenario=sc.name, checks=tuple(out), mu=mr, gains_from=gains_from)
+
+
+def gains_hint(sc: Scenario, design: Design) -> str | None:
+    """One line saying why a run with these gains may look failed, or None when every follower's
+    gains have the properties the theorems assume (``design.verify_gains``: numpy only, no solver).
+
+    Printed after the summary table by ``poscon simulate`` and ``poscon run``: a run of ``paper``
+    goes negative because its published gains violate the hypotheses, not because of the code."""
+    observer = sc.controller == "output"
+    A0, C0 = np.asarray(sc.leader.A, float), np.asarray(sc.leader.C, float)
+    bad = {f.id: problems for f in sc.followers
+           if (problems := verify_gains(f, design.for_follower(f.id), A0, C0, observer=observer))}
+    if not bad:
+        return None
+    builtin = sc.source == f"{sc.name}.toml" and sc.name in builtin_names()
+    sources = {design.followers[fid].source for fid in bad}
+    what = {frozenset({"given"}): "published " if builtin else "given ",
+            frozenset({"best-effort"}): "best-effort "}.get(frozenset(sources), "")
+    first = next(iter(bad))
+    ids = ", ".join(map(str, list(bad)[:10])) + (", ..." if len(bad) > 10 else "")
+    repaired = f"{sc.name}-repaired"
+    line = (f"why: the {what}gains of follower{'s' if len(bad) > 1 else ''} {ids} violate the paper's hypotheses "
+            f"(follower {first}: {bad[first][0]}), so its theorems do not cover this run; "
+            f"`poscon check {sc.name if builtin else sc.source}` lists every failing check")
+    if builtin and repaired in builtin_names():
+        line += f", and `{repaired}` is the same setting with gains that satisfy them"
+    return line

@@ -25,7 +25,7 @@ from scipy.optimize import linprog
 
 from poscon.shared.errors import SolverError
 from poscon.shared.model.scenario import Scenario
-from poscon.shared.theory.stepsize import h_sparse
+from poscon.shared.model.graphs import h_sparse
 from poscon.shared.theory.tolerances import COPOSITIVE_TOL, LP_FEAS_TOL, spectral_radius
 
 _HIGHS = {"primal_feasibility_tolerance": LP_FEAS_TOL, "dual_feasibility_tolerance": LP_FEAS_TOL}

@@ -27,6 +27,7 @@ from poscon.shared.theory.positive import (PositiveStabilization, best_spectral_
                        nonpositive_is_wlog)
 from poscon.shared.theory.lyapunov import assumption1
 from poscon.shared.theory.regulator import RegulatorSolution, solve_regulator
+from poscon.shared.theory.regulator import residual as regulator_residual
 from poscon.shared.model.scenario import Follower, Scenario
 from poscon.shared.theory.stepsize import MuBounds, mu_bounds, scenario_mu
 from poscon.shared.theory.tolerances import DESIGN_RHO_SLACK, REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, scaled, spectral_radius
@@ -158,7 +159,7 @@ def verify_gains(f: Follower, g: FollowerGains, A0: np.ndarray, C0: np.ndarray, 
     """What is wrong with a designed FollowerGains (empty when it passes every gains.* check)."""
     bad = []
     A, B, C = (np.asarray(v, float) for v in (f.A, f.B, f.C))
-    res = float(np.linalg.norm(A @ g.X + B @ g.U - g.X @ A0) + np.linalg.norm(C @ g.X - C0))
+    res = regulator_residual(A, B, C, A0, C0, g.X, g.U)
     if res > REGULATOR_TOL * max(1.0, float(np.abs(A).max()), float(np.abs(B).max())):
         bad.append(f"regulator residual {res:.3g}")
     for name, M in (("X", g.X), ("U", g.U), ("K2", g.K2), ("A+BK1", A + B @ g.K1), ("-K1", -g.K1)):

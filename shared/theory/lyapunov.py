@@ -23,7 +23,8 @@ import numpy as np
 
 from poscon.shared.theory import cvx
 from poscon.shared.model.scenario import Scenario
-from poscon.shared.theory.stepsize import MuBounds, contraction_factor, h_sparse
+from poscon.shared.model.graphs import h_sparse
+from poscon.shared.theory.stepsize import MuBounds, contraction_factor
 from poscon.shared.theory.tolerances import LMI_QMAX, LYAP_TOL
 
 

@@ -178,7 +178,7 @@ def best_spectral_radius(A: np.ndarray, B: np.ndarray, sign: int = 0) -> Positiv
     if best_K is None:
         raise SolverError("positive-stabilization LP: feasible points gave no nonnegative closed loop")
     # An "infeasible" verdict holds only up to the LP's feasibility tolerance: near the boundary a
-    # gain found earlier can beat a mid the LP refused (seen by Hypothesis: by 2e-8). What is
+    # gain found earlier can beat a mid the LP refused. What is
     # achieved bounds the infimum from above, so the bracket stays [min(lo, best), best].
     return PositiveStabilization(rho=best, lower=min(lo, best), K=best_K, sign=sign, lp_solves=lp.solves)
 

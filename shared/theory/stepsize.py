@@ -12,8 +12,8 @@ The distributed observer's error system is w~(k+1) = ((I_N - mu H_sigma(k)) (x) 
   lambda_bar; it decreases up to 2 / (lambda_lo + lambda_hi) and increases after, so the answer is
   min(2 / (lambda_lo + lambda_hi), nonnegativity_bound).
 
-H_p is built sparse, and for N >= EIGSH_MIN_N its extreme eigenvalues come from scipy.sparse eigsh
-(which="SA" for lambda_min, shift-invert as the fallback), so N = 10^4 takes well under a second.
+H_p is built sparse (``graphs.h_sparse``), and for N >= EIGSH_MIN_N its extreme eigenvalues come from scipy.sparse eigsh
+(which="SA" for lambda_min, shift-invert as the fallback), so a large N needs no dense N x N eigendecomposition.
 """
 
 from __future__ import annotations
@@ -23,25 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from poscon.shared.model.graphs import h_sparse
 from poscon.shared.model.scenario import Graph, Scenario
 from poscon.shared.theory.tolerances import EIG_REL_TOL, EIGSH_MIN_N
-
-
-def h_sparse(g: Graph, ids: tuple[int, ...]) -> sp.csr_matrix:
-    """H_p = L_p + diag(a_i0) as a sparse (N, N) matrix, rows in ``ids`` order (as graphs.h_matrix)."""
-    pos = {fid: r for r, fid in enumerate(ids)}
-    N = len(ids)
-    if g.arcs:
-        s = np.fromiter((pos[a] for a, _ in g.arcs), dtype=np.int64, count=len(g.arcs))
-        r = np.fromiter((pos[b] for _, b in g.arcs), dtype=np.int64, count=len(g.arcs))
-    else:
-        s = r = np.zeros(0, dtype=np.int64)
-    adj = sp.csr_matrix((np.ones(len(s)), (r, s)), shape=(N, N))
-    b = np.zeros(N)
-    for fid in g.leader:
-        b[pos[fid]] = 1.0
-    deg = np.asarray(adj.sum(axis=1)).ravel()
-    return (sp.diags(deg + b) - adj).tocsr()
 
 
 @dataclass(frozen=True)

@@ -85,7 +85,3 @@ def spectral_radius(M: np.ndarray) -> float:
     if M.size == 0:
         return 0.0
     return float(np.max(np.abs(np.linalg.eigvals(M))))
-
-
-def is_schur(M: np.ndarray) -> bool:
-    return spectral_radius(M) < 1.0 - SCHUR_MARGIN

@@ -2,12 +2,13 @@
 
 A ``Bus`` offers a publisher per key, callback subscribers, one liveliness token, and liveliness
 watching; ``zenoh_bus.ZenohBus`` is the real one, ``memory.MemoryBus`` an in-process stand-in for
-unit tests of the state machines. Both surface exceptions raised inside a subscriber callback
-through ``on_error`` (zenoh would print and swallow them), via ``CallbackErrors``.
+unit tests of the state machines. Both hand exceptions raised inside a subscriber callback to
+``on_error`` (``CallbackErrors``).
 """
 
 from __future__ import annotations
 
+import traceback
 from typing import Callable, Protocol
 
 Payload = Callable[[bytes], None]
@@ -31,10 +32,11 @@ class Bus(Protocol):
 
 
 class CallbackErrors:
-    """Counts exceptions raised in callbacks and hands them to ``on_error``: never swallowed."""
+    """Hands every exception raised in a callback to ``on_error``: zenoh would print and swallow
+    it, and the clock and agents must fail the run instead. With no ``on_error`` (or one that
+    raises), the traceback goes to stderr: never silence."""
 
     on_error: Callable[[BaseException], None] | None = None
-    callback_errors: int = 0
 
     def _guard(self, fn: Callable, *args) -> None:
         try:
@@ -43,9 +45,10 @@ class CallbackErrors:
             self._callback_failed(e)
 
     def _callback_failed(self, e: BaseException) -> None:
-        self.callback_errors += 1
-        if self.on_error is not None:
-            try:
-                self.on_error(e)
-            except BaseException:  # noqa: BLE001
-                pass
+        if self.on_error is None:
+            traceback.print_exception(e)
+            return
+        try:
+            self.on_error(e)
+        except BaseException as e2:  # noqa: BLE001 -- printed, with e as its context
+            traceback.print_exception(e2)

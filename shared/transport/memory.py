@@ -1,20 +1,18 @@
-"""An in-process stand-in for the Zenoh bus (tests only): the ``base.Bus`` interface on a shared
-``MemoryNetwork`` whose one dispatcher thread delivers every message and liveliness change in
-order, as one Zenoh link would; callbacks never run inside ``put``."""
+"""An in-process stand-in for the Zenoh bus, for unit tests of the state machines: the
+``base.Bus`` interface on a shared ``MemoryNetwork``. Its one dispatcher thread delivers every
+message and liveliness change in order, as one Zenoh link would, and callbacks never run inside
+``put`` (as with Zenoh, a callback may publish without re-entering itself)."""
 
 from __future__ import annotations
 
 import queue
 import threading
-from fnmatch import fnmatchcase
-from typing import Callable
 
 from poscon.shared.transport.base import CallbackErrors, Keyed, Payload, Presence, Pub
 
 
 class MemoryNetwork:
-    """A shared in-process "network" for MemoryBus instances: one dispatcher thread delivers every
-    message and liveliness change in order (like one Zenoh link), callbacks never run inside put."""
+    """What MemoryBus instances share: subscriptions, liveliness tokens and the dispatcher."""
 
     def __init__(self) -> None:
         self._subs: list[tuple[str, Keyed, "MemoryBus"]] = []
@@ -24,7 +22,6 @@ class MemoryNetwork:
         self._lock = threading.Lock()
         self._t = threading.Thread(target=self._run, name="memory-bus", daemon=True)
         self._t.start()
-        self.delivered = 0
 
     def _run(self) -> None:
         while True:
@@ -34,19 +31,18 @@ class MemoryNetwork:
             fn, args, bus = item
             if not bus.closed:
                 bus._guard(fn, *args)
-            self.delivered += 1
 
     def put(self, key: str, payload: bytes) -> None:
         with self._lock:
-            for pat, fn, bus in list(self._subs):
-                if _match(pat, key):
+            for pat, fn, bus in self._subs:
+                if key_matches(pat, key):
                     self._q.put((fn, (key, payload), bus))
 
     def token(self, key: str, alive: bool) -> None:
         with self._lock:
             self._tokens[key] = self._tokens.get(key, 0) + (1 if alive else -1)
-            for pat, fn, bus in list(self._watch):
-                if _match(pat, key):
+            for pat, fn, bus in self._watch:
+                if key_matches(pat, key):
                     self._q.put((fn, (key, alive), bus))
 
     def add_sub(self, pat: str, fn: Keyed, bus: "MemoryBus") -> None:
@@ -54,10 +50,11 @@ class MemoryNetwork:
             self._subs.append((pat, fn, bus))
 
     def add_watch(self, pat: str, fn: Presence, bus: "MemoryBus") -> None:
+        """Watch ``pat``: the tokens alive now are reported first (Zenoh's ``history=True``)."""
         with self._lock:
             self._watch.append((pat, fn, bus))
             for key, n in self._tokens.items():
-                if n > 0 and _match(pat, key):
+                if n > 0 and key_matches(pat, key):
                     self._q.put((fn, (key, True), bus))
 
     def remove(self, bus: "MemoryBus") -> None:
@@ -66,17 +63,23 @@ class MemoryNetwork:
             self._watch = [w for w in self._watch if w[2] is not bus]
 
     def shutdown(self) -> None:
+        """Stop the dispatcher after what is queued (tests call it at teardown)."""
         self._q.put(None)
         self._t.join(timeout=5)
 
 
-def _match(pattern: str, key: str) -> bool:
-    """Zenoh-style match for the wildcards poscon uses: ``*`` one chunk, ``**`` any chunks."""
-    if "**" in pattern:
-        head = pattern.split("**")[0]
-        return key.startswith(head)
-    p, k = pattern.split("/"), key.split("/")
-    return len(p) == len(k) and all(fnmatchcase(kc, pc) if pc == "*" else kc == pc for pc, kc in zip(p, k))
+def key_matches(pattern: str, key: str) -> bool:
+    """Zenoh's rule for a key expression ``pattern`` and a concrete ``key``, for the wildcards
+    poscon uses: ``*`` is exactly one chunk, ``**`` any number of chunks (zero included)."""
+    return _chunks_match(pattern.split("/"), key.split("/"))
+
+
+def _chunks_match(p: list[str], k: list[str]) -> bool:
+    if not p:
+        return not k
+    if p[0] == "**":
+        return any(_chunks_match(p[1:], k[i:]) for i in range(len(k) + 1))
+    return bool(k) and (p[0] == "*" or p[0] == k[0]) and _chunks_match(p[1:], k[1:])
 
 
 class _MemPub:
@@ -90,12 +93,11 @@ class _MemPub:
 
 
 class MemoryBus(CallbackErrors):
-    """The Bus interface on a MemoryNetwork (tests only; no zenoh involved)."""
+    """The Bus interface on a MemoryNetwork; after ``close`` it receives nothing, not even what
+    was queued before."""
 
     def __init__(self, net: MemoryNetwork) -> None:
         self.net = net
-        self.on_error: Callable[[BaseException], None] | None = None
-        self.callback_errors = 0
         self.closed = False
         self._tokens: list[str] = []
 

@@ -2,7 +2,8 @@
 its Linux scheduling policy, Zenoh's thread layout, signals and the garbage collector.
 
 None of this happens at import or inside the bus: a library user's process keeps its own policy,
-environment and collector unless it calls these.
+environment, signal handlers and collector unless it calls these. The measurements behind each
+choice are in deploy/RUNTIME.md (Performance).
 """
 
 from __future__ import annotations
@@ -13,36 +14,33 @@ import threading
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from poscon.shared.cli.options import RuntimeOptions
+    from poscon.shared.transport.options import RuntimeOptions
 
 ONE_THREAD_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
                       "rx: (handover: app), net: (handover: app))")
-"""ZENOH_RUNTIME for runtime processes: every zenoh pool hands its tasks over to one app thread.
-
-Measured on 2 cores (deploy/RUNTIME.md): context switches per step fall ~6x against one worker
-per pool, because receiving, routing, our callback and sending all run on that one thread."""
+"""ZENOH_RUNTIME for runtime processes: every zenoh pool hands its tasks over to one app thread,
+so receiving, routing, our callback and sending run on that one thread: a message costs no
+thread hand-off, and a step far fewer context switches, on a machine with fewer cores than
+processes."""
 
 
 def prepare_runtime_process(opts: "RuntimeOptions") -> None:
-    """First thing in a runtime program's ``main``, before zenoh or Rerun start threads (they
-    inherit both): the scheduling policy ``opts.sched``, and Zenoh's one-thread layout
-    (``ONE_THREAD_RUNTIME``) unless the user set ``ZENOH_RUNTIME`` (zenoh reads it when its first
-    session starts)."""
+    """First thing in a runtime program's ``main``, before zenoh or Rerun start threads, because
+    both settings are inherited or read once: threads inherit the scheduling policy
+    ``opts.sched``, and zenoh reads ``ZENOH_RUNTIME`` when its first session starts (set to
+    ``ONE_THREAD_RUNTIME`` unless the user set it: a value of theirs wins)."""
     apply_sched(opts.sched)
     os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
 
 
 def apply_sched(policy: str) -> bool:
     """Put this thread (and the threads it starts later) under ``policy``; False where the OS
-    has no such policy (not Linux), which changes nothing else. The runtime programs call it
-    first thing in ``main`` (``RuntimeOptions.sched``), before zenoh or Rerun start threads;
-    ``open_bus`` does not, so a library user's process keeps its policy.
+    has no such policy (not Linux), which changes nothing else.
 
     ``batch`` is SCHED_BATCH: same priority and share of the CPU as normal, but a process woken
-    by a message does not preempt the one running. Each agent works ~0.1 ms per wake-up and then
-    blocks, so the woken one waits at most that long, and no agent is interrupted mid-step with
-    its caches cold on return. Measured at N = 5 on 2 cores, four interleaved sets: medians
-    +5 % to +14 % steps/s, involuntary context switches per step 0.18 -> 0.003 (deploy/RUNTIME.md)."""
+    by a message does not preempt the one running. Each agent works a fraction of a millisecond
+    per wake-up and then blocks, so the woken one waits at most that long, and no agent is
+    interrupted mid-step and resumed with its caches cold."""
     want = {"batch": getattr(os, "SCHED_BATCH", None), "normal": getattr(os, "SCHED_OTHER", None)}[policy]
     if want is None or not hasattr(os, "sched_setscheduler"):
         return False
@@ -54,14 +52,17 @@ def apply_sched(policy: str) -> bool:
 
 
 class SignalStop:
-    """SIGINT and SIGTERM set ``event`` (and ``signum``) instead of killing the main thread mid-call.
+    """SIGINT and SIGTERM set ``event`` instead of raising in (or killing) the main thread.
 
-    Use as a context manager in ``main``; the previous handlers are restored on exit.
+    A ``KeyboardInterrupt`` could land anywhere, inside a zenoh call or between two halves of a
+    record write; as a flag, the main loop sees it at its next wait and leaves the normal way,
+    through ``open_bus``'s ``finally`` (a process that exits with its session open can hang:
+    field notes) and the clock's record writes. Use as a context manager in ``main``; the
+    previous handlers are restored on exit.
     """
 
     def __init__(self, event: threading.Event) -> None:
         self.event = event
-        self.signum: int | None = None
         self._old: dict[int, object] = {}
         self._also: list[threading.Event] = []
 
@@ -69,8 +70,7 @@ class SignalStop:
         """Set ``event`` too on a signal (e.g. the event a main loop waits on)."""
         self._also.append(event)
 
-    def _handler(self, signum: int, _frame: object) -> None:
-        self.signum = signum
+    def _handler(self, _signum: int, _frame: object) -> None:
         self.event.set()
         for e in self._also:
             e.set()
@@ -86,13 +86,12 @@ class SignalStop:
 
 
 def quiet_gc() -> None:
-    """Move everything built at start-up out of the collector's sight and collect rarely: a step
-    allocates only short-lived acyclic objects, and each collection costs a step's worth of time
-    (measured: -13 % CPU per step)."""
+    """Once start-up is done: move everything built so far out of the collector's sight and
+    collect rarely. A step allocates only short-lived acyclic objects, which reference counting
+    frees; the collector would only rescan the long-lived start-up objects, at a step's worth of
+    time each pass."""
     import gc
 
     gc.collect()
     gc.freeze()
     gc.set_threshold(50_000, 20, 20)
-
-

@@ -9,17 +9,17 @@ process (``process.SignalStop`` turns both into a flag the main loop sees).
 from __future__ import annotations
 
 import json
-import os
+import re
 import threading
 from contextlib import contextmanager
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import zenoh
 
-from poscon.shared.cli.options import RuntimeOptions
-from poscon.shared.errors import RunError
+from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.transport.base import CallbackErrors, Keyed, Payload, Presence, Pub
 from poscon.shared.transport.gilpin import ThreadStatePin
+from poscon.shared.transport.options import RuntimeOptions
 
 MAX_MESSAGE_SIZE = 2 * 1024 * 1024
 """Zenoh-level cap on a message (the codec's own cap is lower)."""
@@ -31,18 +31,23 @@ CONNECT_TIMEOUT_MS = 30_000
 """How long a client keeps trying to reach its router before the session fails to open."""
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+"""Where a peer without ``--listen`` (and without a config file) listens: a free loopback port."""
+
 
 def zenoh_config(opts: RuntimeOptions) -> "zenoh.Config":
-    """The session config: the file (if any), then mode and endpoints from the flags.
+    """The session config, in this order (a later step wins over an earlier one):
 
-    Without a file: multicast scouting off (runs are joined by explicit endpoints, gossip links
-    the peers), and a peer with no ``--listen`` listens on a free loopback port so that other
-    peers can reach it directly -- since Zenoh 1.9 peers do not relay for each other.
+    1. the ``--config`` file, if any; without one: multicast scouting off (runs are joined by
+       explicit endpoints, gossip links the peers), timestamping off, 16 kB link batches;
+    2. ``--mode`` (without it: the file's mode, else peer) and the message size cap (always);
+    3. every ``--zenoh-set PATH=VALUE``, in order;
+    4. ``--listen`` / ``--connect``. Without a file, a peer with no ``--listen`` listens on a free
+       loopback port so that other peers can reach it directly: since Zenoh 1.9 peers do not
+       relay for each other.
     """
     conf = zenoh.Config.from_file(str(opts.config)) if opts.config is not None else zenoh.Config()
     if opts.mode is not None or opts.config is None:
         conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
-    mode = json.loads(conf.get_json("mode"))
     if opts.config is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("timestamping/enabled", "false")
@@ -51,11 +56,9 @@ def zenoh_config(opts: RuntimeOptions) -> "zenoh.Config":
         conf.insert_json5("transport/link/tx/batch_size", str(LINK_BATCH))
         conf.insert_json5("transport/link/rx/buffer_size", str(LINK_BATCH))
     conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_SIZE))
-    # Tuning hook for measurements (documented in deploy/RUNTIME.md): {"config/path": value, ...}.
-    for path, value in json.loads(os.environ.get("POSCON_ZENOH_SET", "{}")).items():
-        conf.insert_json5(path, json.dumps(value))
+    apply_zenoh_set(conf, opts.zenoh_set)
     listen = list(opts.listen)
-    if not listen and mode == "peer" and opts.config is None:
+    if not listen and opts.config is None and json.loads(conf.get_json("mode")) == "peer":
         listen = [LOOPBACK_ANY_PORT]
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -68,6 +71,33 @@ def zenoh_config(opts: RuntimeOptions) -> "zenoh.Config":
         conf.insert_json5("connect/retry", json.dumps(
             {"period_init_ms": 20, "period_max_ms": 1000, "period_increase_factor": 2}))
     return conf
+
+
+def apply_zenoh_set(conf: "zenoh.Config", pairs: Iterable[tuple[str, str]]) -> None:
+    """Insert each ``(path, JSON5 value)`` of ``--zenoh-set`` into ``conf``. Zenoh checks both
+    against its schema; a refusal is a ``ScenarioError`` naming the flag."""
+    for path, value in pairs:
+        try:
+            conf.insert_json5(path, value)
+        except zenoh.ZError as e:
+            why = ("no such Zenoh config path" if "unknown key" in str(e) else
+                   f"Zenoh does not accept this value there ({_zenoh_reason(e)}; VALUE is JSON5, "
+                   "e.g. 2000, true, 'peer')")
+            raise ScenarioError("--zenoh-set", f"{path}={value}: {why}") from None
+
+
+def check_zenoh_set(pairs: Iterable[tuple[str, str]]) -> None:
+    """``apply_zenoh_set`` on a fresh config (the schema is the same with or without a file):
+    what ``RuntimeOptions`` calls when built, so a bad pair stops a program before it starts
+    anything, not when it opens its session."""
+    apply_zenoh_set(zenoh.Config(), pairs)
+
+
+def _zenoh_reason(e: zenoh.ZError) -> str:
+    # The message is a Rust debug dump, 'Json5Err(Message { msg: "...", ... }) at <source>':
+    # the last line of msg says what is wrong.
+    m = re.search(r'msg: "(.*?)(?<!\\)"', str(e))
+    return m.group(1).split("\\n")[-1].strip(" |=") if m else str(e)
 
 
 class _ZPub:
@@ -87,19 +117,21 @@ class ZenohBus(CallbackErrors):
         self._s = session
         self._live = session.liveliness()
         self._owned: list = []
-        self.on_error: Callable[[BaseException], None] | None = None
-        self.callback_errors = 0
         self._closed = False
         self._pin = pin
-        """The GIL-state pin (``gilpin``) every callback calls first, or None."""
+
+    @property
+    def pin(self) -> ThreadStatePin | None:
+        """The GIL-state pin (``gilpin``) every subscriber callback calls first, or None."""
+        return self._pin
 
     @staticmethod
     def _direct(cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
         """Run ``cb`` on the zenoh thread that received the sample (``indirect=False``).
 
         zenoh-python's default hands every sample to a Python thread of its own per subscriber:
-        one more thread wake-up per message, which is most of a step's cost on a busy machine
-        (measured: deploy/RUNTIME.md). Our callbacks are short and never block.
+        one more thread wake-up per message, a large part of a step's cost on a busy machine
+        (deploy/RUNTIME.md, Performance, item 1). Our callbacks are short and never block.
         """
         return zenoh.handlers.Callback(cb, indirect=False)
 
@@ -147,11 +179,9 @@ class ZenohBus(CallbackErrors):
 
         self._owned.append(self._live.declare_subscriber(key, cb, history=True))
 
-    def zid(self) -> str:
-        return str(self._s.zid())
-
     def close(self) -> None:
-        """Undeclare everything (tokens first, so peers see us leave), then close the session."""
+        """Undeclare everything (tokens first, so peers see us leave), then close the session,
+        which returns only once a callback still running has returned (gilpin.py, step 1)."""
         if self._closed:
             return
         self._closed = True

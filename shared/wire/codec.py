@@ -16,26 +16,31 @@ Every failure is a ``ProtocolError`` whose ``reason`` is one of ``messages.DROP_
 from __future__ import annotations
 
 from math import isfinite as _isfinite
+from typing import Any, Callable, TypeVar
 
 import msgpack
 import numpy as np
 
 from poscon.shared.errors import ProtocolError
-from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
-                       RecordBlock, Report, Tag)
 from poscon.shared.record.rows import Shapes
+from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock, ObserverState,
+                                         Ready, RecordBlock, Report, Tag)
+
+_M = TypeVar("_M")
 
 MAX_PAYLOAD = 1 << 20
 """Largest payload accepted, bytes (above any real message: a 256-step record block of a
 follower with 64 states, a 64-state leader and 8 inputs and outputs is 460 kB)."""
 MAX_STR = 512
+MAX_REASONS = 64
+"""Most entries of a Report's drop counts (there are len(DROP_REASONS) reasons today)."""
 MAX_ITEMS = 4 * MAX_WINDOW
 MAX_VEC = 4096
 """Largest vector length, entries."""
 
 _F8 = np.dtype("<f8")
 _UNPACK = dict(raw=False, use_list=True, strict_map_key=True, max_str_len=MAX_STR,
-               max_bin_len=8 * MAX_VEC * MAX_WINDOW, max_array_len=MAX_ITEMS, max_map_len=64,
+               max_bin_len=8 * MAX_VEC * MAX_WINDOW, max_array_len=MAX_ITEMS, max_map_len=MAX_REASONS,
                max_ext_len=0)
 
 
@@ -85,14 +90,22 @@ def _bad(detail: str) -> ProtocolError:
     return ProtocolError("malformed", detail)
 
 
+_SMALL_PAYLOAD = 256
+"""Payloads up to this size (an observer state is ~45 bytes) are unpacked with msgpack's default
+limits, which derive from the payload's length and cost less than passing ours: in so few
+bytes nothing fits that ours would reject and the exact checks of the decoders would not (a long
+string, bin or array cannot fit; maps and exts are checked by type and size where a record has them)."""
+
+
 def _unpack(buf: bytes, tag: int, length: int, run_id: str | None) -> list:
+    """The body of a ``tag`` record of ``length`` fields, with version and run id checked."""
     if len(buf) > MAX_PAYLOAD:
         raise _bad(f"payload of {len(buf)} bytes exceeds {MAX_PAYLOAD}")
     try:
-        body = msgpack.unpackb(buf, **_UNPACK)
+        body = msgpack.unpackb(buf) if len(buf) <= _SMALL_PAYLOAD else msgpack.unpackb(buf, **_UNPACK)
     except Exception as e:  # msgpack raises many types (ExtraData, ValueError, FormatError, ...)
         raise _bad(f"not msgpack: {type(e).__name__}") from None
-    if not isinstance(body, list) or len(body) < 3:
+    if type(body) is not list or len(body) < 3:
         raise _bad("not a poscon record")
     if body[0] != VERSION or type(body[0]) is not int:
         raise ProtocolError("version", f"protocol version {body[0]!r}, expected {VERSION}")
@@ -111,6 +124,17 @@ def _int(v: object, what: str, lo: int, hi: int) -> int:
     if type(v) is not int or not lo <= v <= hi:
         raise _bad(f"{what} {v!r} is not an int in [{lo}, {hi}]")
     return v
+
+
+_SMALL = 32
+"""Up to this many entries, the finiteness check runs in Python: on a few entries a numpy call
+costs more than the loop (bench_follower_step.py measures the hot path)."""
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    if a.size <= _SMALL:
+        return all(map(_isfinite, a.tolist()))
+    return bool(np.isfinite(a).all())
 
 
 def _floats(v: object, what: str, n: int) -> np.ndarray:
@@ -132,80 +156,45 @@ def _sender(v: object, sender: int | None, lo: int = 1) -> int:
     return fid
 
 
-_SMALL_PAYLOAD = 256
-"""Observer states up to this size take the hot path of ``decode_observer_w`` (one is ~45 bytes)."""
-
-_SMALL = 32
-"""Up to this many entries, the finiteness check runs in Python: 4x faster than numpy on 3-vectors."""
-
-
-def _all_finite(a: np.ndarray) -> bool:
-    if a.size <= _SMALL:
-        return all(map(_isfinite, a.tolist()))
-    return bool(np.isfinite(a).all())
+def _follower(v: object, sender: int | None, shapes: Shapes) -> int:
+    fid = _sender(v, sender)
+    if fid not in shapes.followers:
+        raise _bad(f"unknown follower {fid}")
+    return fid
 
 
-def decode_observer_w(buf: bytes, shapes: Shapes, run_id: str, sender: int) -> tuple[int, np.ndarray]:
-    """(step, w) of an ObserverState, w as a read-only (1, n0) row: the follower's hot path.
-
-    The same checks as ``decode_observer_state`` (one pass for a well-formed payload; anything
-    else raises the same ``ProtocolError``), without building the record.
-    """
-    if len(buf) <= _SMALL_PAYLOAD:
-        try:
-            # msgpack's default limits derive from len(buf); whatever ours would reject in so few
-            # bytes (a long map, an ext) fails the exact type checks below and goes the general way.
-            b = msgpack.unpackb(buf)
-        except Exception:  # noqa: BLE001 -- the general path names the reason
-            b = None
-        if (type(b) is list and len(b) == 6 and b[0] == VERSION and type(b[0]) is int
-                and b[1] == Tag.OBSERVER_STATE and type(b[1]) is int and b[2] == run_id
-                and type(b[2]) is str and b[3] == sender and type(b[3]) is int and b[3] in shapes.followers
-                and type(b[4]) is int and 0 <= b[4] <= MAX_STEPS
-                and type(b[5]) is bytes and len(b[5]) == 8 * shapes.n0):
-            w = np.frombuffer(b[5], dtype=_F8)
-            if _all_finite(w):
-                return b[4], w.reshape(1, shapes.n0)
-    m = decode_observer_state(buf, shapes, run_id, sender)
-    return m.step, m.w.reshape(1, shapes.n0)
+def decode_observer(buf: bytes, shapes: Shapes, run_id: str | None, sender: int | None) -> tuple[str, int, int, np.ndarray]:
+    """(run id, sender, step, w) of an ObserverState, w a read-only (1, n0) row: the one path of
+    its checks, and the follower's hot path (one per neighbour and step), which needs no record.
+    So the field checks of ``_follower``, ``_int`` and ``_floats`` are written out as one guard
+    each; a payload that fails one goes to the helper, which raises with the reason."""
+    b = _unpack(buf, Tag.OBSERVER_STATE, 6, run_id)
+    fid, step, w = b[3], b[4], b[5]
+    if type(fid) is not int or fid not in shapes.followers or (sender is not None and fid != sender):
+        _follower(fid, sender, shapes)
+    if type(step) is not int or not 0 <= step <= MAX_STEPS:
+        _int(step, "step", 0, MAX_STEPS)
+    n0 = shapes.n0
+    if type(w) is not bytes or len(w) != 8 * n0:
+        _floats(w, "w", n0)
+    a = np.frombuffer(w, dtype=_F8)
+    if not _all_finite(a):
+        raise ProtocolError("non_finite", "w has a non-finite entry")
+    return b[2], fid, step, a.reshape(1, n0)
 
 
 def decode_observer_state(buf: bytes, shapes: Shapes, run_id: str | None = None,
                           sender: int | None = None) -> ObserverState:
-    """An ObserverState; ``sender`` (from the key) must match the payload's.
-
-    The hot path of a run (one per neighbour per step): a well-formed payload is checked in one
-    pass; anything else goes through the general checks below for the exact reason.
-    """
-    if len(buf) <= MAX_PAYLOAD:
-        try:
-            b = msgpack.unpackb(buf, **_UNPACK)
-        except Exception:  # noqa: BLE001 -- the general path names the reason
-            b = None
-        if (type(b) is list and len(b) == 6 and b[0] == VERSION and type(b[0]) is int
-                and b[1] == Tag.OBSERVER_STATE and type(b[1]) is int and type(b[2]) is str
-                and (run_id is None or b[2] == run_id) and type(b[3]) is int
-                and (sender is None or b[3] == sender) and b[3] in shapes.followers
-                and type(b[4]) is int and 0 <= b[4] <= MAX_STEPS
-                and type(b[5]) is bytes and len(b[5]) == 8 * shapes.n0):
-            w = np.frombuffer(b[5], dtype=_F8)
-            if _all_finite(w):
-                return ObserverState(run_id=b[2], sender=b[3], step=b[4], w=w)
-    b = _unpack(buf, Tag.OBSERVER_STATE, 6, run_id)
-    fid = _sender(b[3], sender)
-    if fid not in shapes.followers:
-        raise _bad(f"unknown follower {fid}")
-    return ObserverState(run_id=b[2], sender=fid, step=_int(b[4], "step", 0, MAX_STEPS),
-                         w=_floats(b[5], "w", shapes.n0))
+    """An ObserverState; ``sender`` (from the key) must match the payload's."""
+    rid, fid, step, w = decode_observer(buf, shapes, run_id, sender)
+    return ObserverState(run_id=rid, sender=fid, step=step, w=w[0])
 
 
 def decode_record_block(buf: bytes, shapes: Shapes, run_id: str | None = None,
                         sender: int | None = None) -> RecordBlock:
     """A RecordBlock of 1..MAX_WINDOW rows of exactly ``shapes.row_width(sender)`` entries."""
     b = _unpack(buf, Tag.RECORD_BLOCK, 6, run_id)
-    fid = _sender(b[3], sender)
-    if fid not in shapes.followers:
-        raise _bad(f"unknown follower {fid}")
+    fid = _follower(b[3], sender, shapes)
     first = _int(b[4], "first", 0, MAX_STEPS)
     width = shapes.row_width(fid)
     if type(b[5]) is not bytes:
@@ -266,11 +255,21 @@ def decode_report(buf: bytes, run_id: str | None = None, sender: int | None = No
     b = _unpack(buf, Tag.REPORT, 6, run_id)
     fid = _sender(b[3], sender, 0)
     last = _int(b[4], "last_step", -1, MAX_STEPS)
-    if type(b[5]) is not dict:
-        raise _bad("dropped is not a map")
+    if type(b[5]) is not dict or len(b[5]) > MAX_REASONS:
+        raise _bad(f"dropped is not a map of at most {MAX_REASONS} reasons")
     dropped = {}
     for k, v in b[5].items():
         if type(k) is not str or len(k) > 32:
             raise _bad("dropped has a bad reason key")
         dropped[k] = _int(v, f"dropped[{k}]", 0, 2**62)
     return Report(run_id=b[2], sender=fid, last_step=last, dropped=dropped)
+
+
+def decode_or_drop(drops: Drops, decode: Callable[..., _M], payload: bytes, *args: Any) -> _M | None:
+    """``decode(payload, *args)``, or None after counting the ``ProtocolError``'s reason in
+    ``drops``: what every subscriber does with a payload that does not belong."""
+    try:
+        return decode(payload, *args)
+    except ProtocolError as e:
+        drops.add(e.reason)
+        return None

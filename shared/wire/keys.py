@@ -104,16 +104,6 @@ def report_sub(run_id: str) -> str:
     return f"{_run(run_id)}/report/*"
 
 
-def ctl_sub(run_id: str) -> str:
-    """Grant and End (what every agent listens to from the clock)."""
-    return f"{_run(run_id)}/ctl/*"
-
-
-def observer_all_sub(run_id: str) -> str:
-    """Every observer key of the run (for tests and tools that watch the exchange)."""
-    return f"{_run(run_id)}/obs/*/*"
-
-
 # -- parsing (keys that arrive on wildcard subscriptions) --------------------------------------
 
 

@@ -18,6 +18,7 @@ Room for later issues: a new record type takes a new ``TAG``; a changed layout b
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,25 @@ MAX_WINDOW = 256
 """Upper bound on any grant window and leader block length (steps)."""
 MAX_STEPS = 10**9
 """Upper bound on any step number on the wire."""
+STARTUP_TIMEOUT = 60.0
+"""Seconds the clock waits for every agent's token and Ready (the roll call) before it aborts the
+run. Long enough for a follower started without a design to compute its gains. An agent waits
+twice as long for its first grant (``AGENT_STARTUP_TIMEOUT``), so that the clock, which can name
+who is missing, is the one that reports a failed start."""
+AGENT_STARTUP_TIMEOUT = 2 * STARTUP_TIMEOUT
+"""Seconds an agent waits for its first grant before it gives up on the clock."""
+
+
+def heartbeat_period(deadline: float) -> float:
+    """The clock repeats its grant when it has sent none for this long (``deadline`` / 2), so that
+    an agent waiting between slow steps (``--rate``) knows the clock is alive."""
+    return deadline / 2
+
+
+def clock_silence_limit(deadline: float) -> float:
+    """An agent that has heard nothing from the clock for this long (four heartbeats and a
+    second of slack) takes it for gone and exits."""
+    return 2 * deadline + 1.0
 
 
 class Tag:
@@ -157,3 +177,20 @@ DROP_REASONS = (
     "non_finite",     # NaN or infinity in a vector
     "version",        # another protocol version
 )
+
+
+class Drops:
+    """Messages dropped, counted per reason (``DROP_REASONS``); safe from any callback thread."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts = dict.fromkeys(DROP_REASONS, 0)
+
+    def add(self, reason: str) -> None:
+        with self._lock:
+            self._counts[reason] = self._counts.get(reason, 0) + 1
+
+    def nonzero(self) -> dict[str, int]:
+        """The reasons counted at least once: the ``summary.json`` form."""
+        with self._lock:
+            return {k: v for k, v in self._counts.items() if v}

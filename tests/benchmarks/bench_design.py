@@ -4,7 +4,7 @@ t0 = time.perf_counter()
 from poscon.shared.theory.checks import run_checks
 from poscon.shared.theory.design import design_scenario, resolve_design
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 t1 = time.perf_counter()
 sc = load_scenario("paper-repaired"); d = design_scenario(sc); r = run_checks(sc)
 t2 = time.perf_counter()

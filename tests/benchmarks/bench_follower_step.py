@@ -24,7 +24,8 @@ from poscon.agents.follower import FollowerAgent
 from poscon.shared.theory.design import resolve_design
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import Grant, LeaderBlock
-from poscon.shared.model.scenario import load_scenario, switching_signal
+from poscon.shared.model.load import load_scenario
+from poscon.shared.model.seeded import switching_signal
 
 RUN_ID = "bench"
 WINDOW = 64

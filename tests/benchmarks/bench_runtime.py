@@ -3,10 +3,12 @@
 
     python tests/benchmarks/bench_runtime.py                 # N = 5 (paper), 20, 50; 3 repetitions
     python tests/benchmarks/bench_runtime.py --ns 5 --windows 1,16,64 --reps 5
+    python tests/benchmarks/bench_runtime.py --ns 5 --rerun off,save   # the cost of writing run.rrd
     python tests/benchmarks/bench_runtime.py --helics        # also HELICS peers, same session
 
 Each run is ``poscon run SCENARIO --rerun off`` as a user would start it (launcher, clock, leader
-and followers as processes, Zenoh peers on loopback). Figures:
+and followers as processes, Zenoh peers on loopback); ``--rerun off,save`` runs both, repetitions
+interleaved, and prints the rate of each (``save``: the clock also streams ``run.rrd``). Figures:
 
 - steps/s: T / (time from the first grant to the last complete step), from ``summary.json``;
 - start-up: from spawning ``poscon run`` to the clock's first grant (step 0), wall clock;
@@ -16,7 +18,8 @@ and followers as processes, Zenoh peers on loopback). Figures:
 
 N = 20 and 50 use ``generate_scenario(N, seed=1, extra_edges=0)``: per graph a random spanning
 tree (mean degree ~2, like the HELICS ring), two graphs switched every 20 steps. HELICS numbers
-come from ``/work/shared/bench/helics/run.sh`` (or ``$HELICS_BENCH``) when ``--helics`` is given.
+come from ``../shared/bench/helics/run.sh`` next to the repository (or ``$HELICS_BENCH``) when
+``--helics`` is given.
 """
 
 from __future__ import annotations
@@ -34,15 +37,20 @@ from pathlib import Path
 
 TARGETS = {5: 2500, 20: 500, 50: 175}
 STARTUP_TARGETS = {5: 3.0, 50: 15.0}
+FOLLOWER_PEAK_RSS_TARGET_MB = 70
+"""A follower's peak resident set (VmHWM), shared libraries' pages included (tests/test_runtime.py)."""
+FOLLOWER_PSS_TARGET_MB = 30
+"""A follower's proportional set size: its share of the pages it maps (tests/test_runtime.py)."""
 DEFAULT_STEPS = {5: 20000, 20: 5000, 50: 2000}
-HELICS = Path(os.environ.get("HELICS_BENCH", "/work/shared/bench/helics/run.sh"))
+REPO = Path(__file__).resolve().parents[2]
+HELICS = Path(os.environ.get("HELICS_BENCH") or REPO.parent / "shared" / "bench" / "helics" / "run.sh")
 
 
 def scenario_for(n: int, tmp: Path) -> str:
     if n == 5:
         return "paper"
     from poscon.shared.theory.generate import generate_scenario
-    from poscon.shared.model.scenario import dumps_scenario
+    from poscon.shared.model.dump import dumps_scenario
 
     sc = generate_scenario(n, seed=1, extra_edges=0, dwell=20, steps=1000)
     path = tmp / f"bench-{n}.toml"
@@ -51,8 +59,9 @@ def scenario_for(n: int, tmp: Path) -> str:
 
 
 SAMPLE_EVERY = 0.5
-"""Seconds between memory samples. Reading /proc/PID/smaps_rollup walks the process's mappings
-under its mmap lock: sampled every 50 ms it slowed the N = 5 run it measured by ~25 %."""
+"""Seconds between memory samples (VmHWM). PSS is read once per run: reading
+/proc/PID/smaps_rollup walks the process's mappings under its mmap lock, which slows the run it
+measures when done often."""
 
 
 def follower_pids(run_id: str) -> list[int]:
@@ -87,11 +96,12 @@ def pss(pid: int) -> float | None:
         return None
 
 
-def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path, transport: str | None = None) -> dict:
+def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path, transport: str | None = None,
+            rerun: str = "off") -> dict:
     run_id = "B" + uuid.uuid4().hex[:10]
     out = tmp / run_id
     argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
-            "--run-id", run_id, "--rerun", "off", "--quiet", "--mode", mode]
+            "--run-id", run_id, "--rerun", rerun, "--quiet", "--mode", mode]
     if window is not None:
         argv += ["--window", str(window)]
     if transport is not None:
@@ -120,8 +130,8 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path,
     return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
             "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
             "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss_max, "load": load, "window": rt.get("window"),
-            "mode": rt.get("mode"), "transport": transport or "default",
-            "error": (s.get("error") or {}).get("message")}
+            "mode": rt.get("mode"), "transport": transport or "default", "rerun": rerun,
+            "error": (s.get("error") or {}).get("message") or (stderr.strip()[-300:] if p.returncode else None)}
 
 
 def run_helics(ns: list[int], reps: int) -> str:
@@ -133,7 +143,7 @@ def run_helics(ns: list[int], reps: int) -> str:
     return "\n".join(lines) if lines else (cp.stdout[-500:] + cp.stderr[-500:])
 
 
-def report(n: int, w: int | None, transport: str | None, steps: int, runs: list[dict]) -> None:
+def report(n: int, w: int | None, transport: str | None, rerun: str, steps: int, runs: list[dict]) -> None:
     ok = [r for r in runs if r["ok"]]
     if not ok:
         print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
@@ -142,11 +152,13 @@ def report(n: int, w: int | None, transport: str | None, steps: int, runs: list[
     start = [r["startup_s"] for r in ok]
     target = TARGETS.get(n)
     st = STARTUP_TARGETS.get(n)
-    print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} W={ok[0]['window']:<3} T={steps:<6} steps/s median {statistics.median(rate):7.0f} "
+    print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} rerun={rerun:<4} W={ok[0]['window']:<3} T={steps:<6} "
+          f"steps/s median {statistics.median(rate):7.0f} "
           f"[{', '.join(f'{v:.0f}' for v in rate)}]"
           + (f" (target {target})" if target else "")
           + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
-          + f"  follower peak RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target 60), PSS max {max(r['pss_mb'] for r in ok):.0f} MB"
+          + f"  follower peak RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target {FOLLOWER_PEAK_RSS_TARGET_MB}), "
+          f"PSS max {max(r['pss_mb'] for r in ok):.0f} MB (target {FOLLOWER_PSS_TARGET_MB})"
           + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
 
 
@@ -159,12 +171,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", choices=("auto", "peer", "router"), default="auto")
     ap.add_argument("--transports", default="", help="local transports to compare, e.g. unix,tcp "
                     "(repetitions interleaved; default: poscon run's)")
+    ap.add_argument("--rerun", default="off", help="Rerun modes to compare, e.g. off,save (repetitions "
+                    "interleaved; default off)")
     ap.add_argument("--helics", action="store_true", help="also run the HELICS peer benchmark (tcp core)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     a = ap.parse_args(argv)
     ns = [int(x) for x in a.ns.split(",")]
     windows = [int(x) for x in a.windows.split(",")] if a.windows else [None]
     transports = a.transports.split(",") if a.transports else [None]
+    reruns = a.rerun.split(",")
+    variants = [(t, r) for r in reruns for t in transports]
     print(f"# poscon runtime benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}  "
           f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME', '(poscon default)')}", flush=True)
     results = []
@@ -174,14 +190,14 @@ def main(argv: list[str] | None = None) -> int:
             scen = scenario_for(n, tmp)
             steps = a.steps or DEFAULT_STEPS.get(n, 2000)
             for w in windows:
-                # repetitions interleaved across transports: a slow phase of the host hits each alike
-                by_tr: dict = {t: [] for t in transports}
+                # repetitions interleaved across variants: a slow phase of the host hits each alike
+                by_variant: dict = {v: [] for v in variants}
                 for _ in range(a.reps):
-                    for t in transports:
-                        by_tr[t].append(one_run(scen, steps, w, a.mode, tmp, t))
-                for t, runs in by_tr.items():
-                    results += [dict(r, N=n, steps=steps) for r in runs]
-                    report(n, w, t, steps, runs)
+                    for t, r in variants:
+                        by_variant[(t, r)].append(one_run(scen, steps, w, a.mode, tmp, t, r))
+                for (t, r), runs in by_variant.items():
+                    results += [dict(x, N=n, steps=steps) for x in runs]
+                    report(n, w, t, r, steps, runs)
         if a.helics:
             print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
     if a.json:

@@ -14,7 +14,7 @@ import time
 
 from poscon.shared.theory.design import resolve_design
 from poscon.shared.theory.generate import generate_scenario
-from poscon.shared.model.scenario import load_scenario
+from poscon.shared.model.load import load_scenario
 from poscon.shared.sim.simulator import run_stats, simulate
 
 

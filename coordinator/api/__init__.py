@@ -1,0 +1,1 @@
+"""poscon: placeholder while the API is written."""

@@ -1,0 +1,205 @@
+"""The record of a distributed run, filled as the agents' blocks arrive: ``Recorder``.
+
+The clock (``clock.Clock``) decides which steps of which agent belong to the run and hands them
+here: each follower's rows as they came (the ``record.rows`` layout, never taken apart), the
+leader's x0, and sigma(k) of every step it granted. The recorder
+
+- hands every newly completed range of steps to the sink (``RerunSink.log_block``: the rows as
+  stored, no copy and no per-step dicts), when the clock says they are complete;
+- builds the ``Trajectory`` of the complete steps (``trajectory_from_rows``) and writes the run
+  directory (``write_run_dir``, every file atomic), with the runtime part of ``summary.json``
+  (status, drops, timings) composed from the clock's ``Outcome``.
+
+Storage is in chunks of ``CHUNK`` steps, allocated as steps arrive, so memory follows the steps
+recorded and not the T planned; the chunk is also the natural unit for writing a record out while
+the run goes on.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from poscon.shared import atomic
+from poscon.shared.errors import RunError
+from poscon.shared.model.gains import Design
+from poscon.shared.model.scenario import Scenario
+from poscon.shared.record.rows import NO_INPUT, Shapes
+from poscon.shared.record.rundir import write_run_dir
+from poscon.shared.record.trajectory import Trajectory, trajectory_from_rows
+from poscon.shared.transport.options import RuntimeOptions
+
+CHUNK = 1024
+"""Steps per storage chunk: small against a long run, large against a grant window (<= 256)."""
+NO_GRAPH = -1
+"""sigma of the final step T, which has no graph (what the sink expects there)."""
+
+
+class BlockSink(Protocol):
+    """What the recorder feeds (``RerunSink`` is one): ranges of complete steps, in step order,
+    contiguous across calls; arrays may be views, the sink copies what it keeps."""
+
+    def log_block(self, first: int, sigma: Sequence[int] | np.ndarray, x0: np.ndarray,
+                  rows: Mapping[int, np.ndarray]) -> None: ...
+
+
+class _Chunks:
+    """Rows of one signal (a follower's record rows, x0, sigma) by step, in chunks of CHUNK steps."""
+
+    def __init__(self, tail: tuple[int, ...], dtype: type) -> None:
+        self.tail, self.dtype = tail, dtype
+        self.chunks: dict[int, np.ndarray] = {}
+
+    def put(self, first: int, rows: np.ndarray) -> None:
+        """Store rows (S, *tail) as steps first .. first+S-1."""
+        done, S = 0, len(rows)
+        while done < S:
+            c, off = divmod(first + done, CHUNK)
+            chunk = self.chunks.get(c)
+            if chunk is None:
+                chunk = self.chunks[c] = np.empty((CHUNK, *self.tail), dtype=self.dtype)
+            n = min(S - done, CHUNK - off)
+            chunk[off:off + n] = rows[done:done + n]
+            done += n
+
+    def view(self, first: int, stop: int) -> np.ndarray:
+        """Steps first .. stop-1, all in one chunk: a view."""
+        c, off = divmod(first, CHUNK)
+        assert stop - c * CHUNK <= CHUNK, "a view stays inside one chunk"
+        return self.chunks[c][off:off + stop - first]
+
+    def gather(self, stop: int) -> np.ndarray:
+        """Steps 0 .. stop-1 in one array (a copy)."""
+        n = -(-stop // CHUNK)
+        if n == 0:
+            return np.empty((0, *self.tail), dtype=self.dtype)
+        return np.concatenate([self.chunks[c] for c in range(n)])[:stop]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Outcome:
+    """What the clock knows at the end of a run, for its record."""
+
+    error: RunError | None
+    """Why the run was aborted, or None if it completed."""
+    last_complete: int
+    """Last step every agent delivered (-1: none)."""
+    agents: int
+    window: int
+    rate: float | None
+    deadline: float
+    grants: int
+    """Grants sent (heartbeats included)."""
+    dropped: dict[str, dict[str, int] | None]
+    """Drop counts per reason: "clock" and each agent by name; None for an agent that sent no report."""
+    roll_call_s: float | None
+    """Seconds from the clock's start to step 0's grant (None: the roll call never completed)."""
+    step0_wall_time: float | None
+    """Wall time of step 0's grant."""
+    run_s: float | None
+    """Seconds from step 0's grant to the completion of step T (None: not completed)."""
+
+
+def runtime_summary(outcome: Outcome, opts: RuntimeOptions, run_id: str, T: int) -> dict[str, Any]:
+    """The ``summary.json`` entries of a distributed run beyond those of ``poscon simulate``."""
+    totals: dict[str, int] = {}
+    for d in outcome.dropped.values():
+        for k, v in (d or {}).items():
+            totals[k] = totals.get(k, 0) + v
+    run_s = outcome.run_s
+    extra: dict[str, Any] = {
+        "status": "ok" if outcome.error is None else "aborted",
+        "dropped": {"total": totals, "by_agent": outcome.dropped},
+        "runtime": {
+            "run_id": run_id, "agents": outcome.agents, "window": outcome.window,
+            "rate": outcome.rate, "deadline": outcome.deadline, "mode": opts.mode or "peer",
+            "transport": opts.listen[0].split("/")[0] if opts.listen else None, "sched": opts.sched,
+            "last_complete_step": outcome.last_complete, "grants": outcome.grants,
+            "roll_call_s": outcome.roll_call_s,
+            "step0_wall_time": outcome.step0_wall_time,
+            "run_s": run_s,
+            "steps_per_s": (T / run_s) if run_s else None,
+        },
+    }
+    if outcome.error is not None:
+        e = outcome.error
+        extra["error"] = {"message": str(e), "agent": e.agent, "step": e.step}
+    return extra
+
+
+class Recorder:
+    """A run's record as it arrives, its feed to the sink, and its run directory.
+
+    ``granted``, ``add_leader`` and ``add_rows`` run in the clock's callbacks (under its lock);
+    ``completed`` runs on the clock's main thread and only reads steps that are complete, which
+    nobody writes again.
+    """
+
+    def __init__(self, sc: Scenario, T: int, sink: BlockSink | None = None) -> None:
+        self.sc, self.T, self.sink = sc, T, sink
+        self.shapes = Shapes.of(sc)
+        self.sigma = _Chunks((), np.int64)
+        self.x0 = _Chunks((self.shapes.n0,), np.float64)
+        self.rows = {fid: _Chunks((self.shapes.row_width(fid),), np.float64) for fid in self.shapes.followers}
+        self.u = {fid: self.shapes.row_slices(fid).u for fid in self.shapes.followers}
+        self.sigma.put(T, np.array([NO_GRAPH]))
+        self.fed = -1
+        """Last step handed to the sink."""
+        self.sink_error: str | None = None
+        """Set if the sink broke its promise never to raise (then it is fed no more)."""
+
+    # -- filled by the clock's callbacks -------------------------------------------------------
+
+    def granted(self, first: int, graphs: Sequence[int]) -> None:
+        """sigma(first + j) = graphs[j]: the graphs of newly granted steps, as the clock decided."""
+        self.sigma.put(first, np.asarray(graphs, dtype=np.int64))
+
+    def add_leader(self, first: int, x0: np.ndarray) -> None:
+        """x0 (S, n0) of steps first .. first+S-1."""
+        self.x0.put(first, x0)
+
+    def add_rows(self, fid: int, first: int, rows: np.ndarray) -> None:
+        """Follower ``fid``'s record rows (S, width) of steps first .. first+S-1. The u a
+        follower files for the final step T is not an input of the run: stored as ``NO_INPUT``."""
+        self.rows[fid].put(first, rows)
+        if first <= self.T < first + len(rows):
+            self.rows[fid].view(self.T, self.T + 1)[0, self.u[fid]] = NO_INPUT
+
+    # -- the clock's main thread ---------------------------------------------------------------
+
+    def completed(self, upto: int) -> None:
+        """Steps 0 .. upto are complete: hand the new ones to the sink, one block per chunk."""
+        while self.fed < upto:
+            first = self.fed + 1
+            stop = min(upto + 1, (first // CHUNK + 1) * CHUNK)
+            if self.sink is not None:
+                try:
+                    self.sink.log_block(first, self.sigma.view(first, stop), self.x0.view(first, stop),
+                                        {fid: c.view(first, stop) for fid, c in self.rows.items()})
+                except Exception as e:  # noqa: BLE001 -- the run goes on; the error is reported at the end
+                    self.sink_error = f"the Rerun sink failed at step {first}: {type(e).__name__}: {e}"
+                    self.sink = None
+            self.fed = stop - 1
+
+    def trajectory(self, K: int) -> Trajectory:
+        """The Trajectory of steps 0 .. K (K >= 0, all complete)."""
+        return trajectory_from_rows(self.shapes, self.sc.leader.C, self.sigma.gather(K), self.x0.gather(K + 1),
+                                    {fid: c.gather(K + 1) for fid, c in self.rows.items()},
+                                    tuple(g.name for g in self.sc.graphs))
+
+    def write(self, out: Path, design: Design, extra: dict[str, Any], *, last_complete: int,
+              seed: int | None) -> None:
+        """The run directory of steps 0 .. last_complete, ``extra`` added to ``summary.json``;
+        with no step complete, ``summary.json`` alone (``"complete": false``)."""
+        if last_complete >= 0:
+            write_run_dir(out, self.sc, design, self.trajectory(last_complete), extra_summary=extra, seed=seed,
+                          planned_steps=self.T)
+            return
+        out.mkdir(parents=True, exist_ok=True)
+        atomic.write_text(out / "summary.json", json.dumps({"scenario": self.sc.name, "steps": 0,
+                                                            "planned_steps": self.T, "complete": False, **extra},
+                                                           indent=2) + "\n")

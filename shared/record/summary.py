@@ -1,0 +1,114 @@
+"""The summary of a run (``summary.json``): positivity, convergence and the Lyapunov function.
+
+Tolerances are named here (documented in README "Run records") and echoed in the summary; the
+derived quantities (e, ||x0 - w||, min x) come from ``record.derived``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from poscon.shared.record import derived
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.trajectory import Trajectory
+
+CONVERGENCE_RTOL = 1e-6
+"""Converged: max_i |e_i(T)| <= CONVERGENCE_RTOL * max(1, max_k |y0(k)|): relative to the leader's
+output scale, so the verdict does not depend on the units of y."""
+LYAPUNOV_RTOL = 1e-12
+"""Monotone: V(k+1) <= V(k) + LYAPUNOV_RTOL * max(1, V(0)) for every k: a rise of rounding size
+(once V is near zero) is not an increase."""
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def lyapunov_values(traj: Trajectory, P0: np.ndarray | None = None) -> np.ndarray:
+    """V(k) = sum_i w~_i(k)^T P0 w~_i(k), w~_i = x0 - w_i (the paper's common quadratic function)."""
+    n0 = traj.x0.shape[1]
+    P = np.eye(n0) if P0 is None else np.asarray(P0)
+    V = np.zeros(len(traj.k))
+    for f in traj.followers.values():
+        d = traj.x0 - f.w
+        V += np.einsum("ki,ij,kj->k", d, P, d)
+    return V
+
+
+def summarize(traj: Trajectory, P0: np.ndarray | None = None, planned_steps: int | None = None) -> dict[str, Any]:
+    """The ``summary.json`` content (tolerances named in this module, echoed in the output).
+
+    ``planned_steps``: the T the run was asked for. A shorter (partial) record is marked
+    ``"complete": false`` and never reports ``converged``: convergence is judged at T only."""
+    scale = max(1.0, float(np.nanmax(np.abs(traj.y0)))) if traj.y0.size else 1.0
+    conv_tol = CONVERGENCE_RTOL * scale
+    fol: dict[str, Any] = {}
+    worst_err = 0.0
+    positive = True
+    for fid, f in sorted(traj.followers.items()):
+        neg = np.nonzero((f.x < -POSITIVITY_TOL).any(axis=1))[0]
+        err = np.abs(f.e).reshape(len(f.e), -1).max(axis=1)  # max_j |e_ij(k)|, q >= 1
+        ok = err <= conv_tol
+        # first step from which the error stays within tolerance
+        bad = np.nonzero(~ok)[0]
+        conv_step = 0 if bad.size == 0 else (int(bad[-1]) + 1 if bad[-1] + 1 < len(err) else None)
+        final_err = float(err[-1])
+        worst_err = max(worst_err, final_err) if math.isfinite(final_err) else math.inf
+        positive &= neg.size == 0
+        fol[str(fid)] = {
+            "min_state": _finite_or_none(float(derived.min_entry(f.x).min())),
+            "first_negative_step": int(neg[0]) if neg.size else None,
+            "final_abs_error": _finite_or_none(final_err),
+            "final_observer_error": _finite_or_none(float(derived.observer_error(traj.x0[-1], f.w[-1]))),
+            "min_observer_entry": _finite_or_none(float(derived.min_entry(f.w).min())),
+            "convergence_step": conv_step,
+            "min_eta_entry": None if f.eta is None else _finite_or_none(float(derived.min_entry(f.eta).min())),
+        }
+    V = lyapunov_values(traj, P0)
+    mono = bool(np.all(np.diff(V) <= LYAPUNOV_RTOL * max(1.0, float(V[0])))) if len(V) > 1 else True
+    complete = planned_steps is None or traj.steps >= planned_steps
+    return {
+        "steps": traj.steps,
+        "planned_steps": traj.steps if planned_steps is None else planned_steps,
+        "complete": complete,
+        "controller": traj.controller,
+        "positivity_ok": bool(positive),
+        "observer_positivity_ok": all(
+            (v["min_observer_entry"] is not None and v["min_observer_entry"] >= -POSITIVITY_TOL)
+            for v in fol.values()),
+        "converged": bool(complete and worst_err <= conv_tol),
+        "lyapunov_monotone": mono,
+        "max_final_abs_error": _finite_or_none(worst_err),
+        "followers": fol,
+        "tolerances": {"positivity_abs": POSITIVITY_TOL, "convergence_abs": conv_tol,
+                       "convergence_rtol": CONVERGENCE_RTOL, "lyapunov_rtol": LYAPUNOV_RTOL},
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A readable summary table of ``summary.json`` for the terminal."""
+    def num(v: Any) -> str:
+        return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
+
+    lines = [f"{'follower':>8} {'min x':>10} {'first x<0':>9} {'|e(T)|':>10} {'|w~(T)|':>10} {'min w':>10}"]
+    for fid, f in summary["followers"].items():
+        lines.append(f"{fid:>8} {num(f['min_state']):>10} {num(f['first_negative_step']):>9} "
+                     f"{num(f['final_abs_error']):>10} {num(f['final_observer_error']):>10} "
+                     f"{num(f['min_observer_entry']):>10}")
+    tol = summary.get("tolerances", {})
+    neg = [fid for fid, f in summary["followers"].items() if f["first_negative_step"] is not None]
+    lines.append("")
+    if not summary.get("complete", True):
+        lines.append(f"PARTIAL record: steps 0..{summary['steps']} of {summary['planned_steps']}")
+    lines.append("positivity:  " + ("ok, every follower state stayed >= 0" if summary["positivity_ok"] else
+                                    f"VIOLATED by follower(s) {', '.join(neg)} (entries below "
+                                    f"-{tol.get('positivity_abs', POSITIVITY_TOL):g})"))
+    lines.append("convergence: " + ("ok" if summary["converged"] else "NOT reached")
+                 + f", max |e_i(T)| = {num(summary.get('max_final_abs_error'))}"
+                 + f" (tolerance {num(tol.get('convergence_abs'))}, T = {summary['steps']})")
+    lines.append("lyapunov:    V(k) = sum |x0 - w_i|^2_P0 " + ("non-increasing" if summary["lyapunov_monotone"]
+                                                          else "INCREASED at some step"))
+    return "\n".join(lines)
