@@ -20,7 +20,7 @@ from poscon.shared.errors import ProtocolError, RunError
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import (AGENT_STARTUP_TIMEOUT, MAX_WINDOW, Drops, End, Ready, Report,
+from poscon.shared.wire.messages import (AGENT_STARTUP_TIMEOUT, MAX_WINDOW, Drops, End, Grant, Ready, Report,
                                          clock_silence_limit)
 
 WAIT_PERIOD = 0.25
@@ -113,6 +113,11 @@ class AgentBase:
         if g is None:
             return
         with self.lock:
+            try:
+                self._take_faults(g)
+            except ProtocolError as e:
+                self.drops.add(e.reason)
+                return
             self.last_heard = self.time.monotonic()
             if self.started_at is None:
                 self.started_at = self.last_heard
@@ -125,6 +130,10 @@ class AgentBase:
             if g.upto > self.upto:
                 self.upto = min(g.upto, self.T)
             self._on_grant_locked()
+
+    def _take_faults(self, g: Grant) -> None:
+        """Hook: file the planned faults of the grant's steps that concern this agent, before
+        anything of the grant is used; ``ProtocolError`` if they do not fit (the grant is dropped)."""
 
     def _forget_sigma(self, before: int) -> None:
         """Forget sigma(s) for s < before, also when a later grant repeats it: memory stays O(W)
@@ -154,6 +163,8 @@ class AgentBase:
             if stop.is_set():
                 self._send_report()
                 return EXIT_INTERRUPTED
+            if isinstance(self.failure, RunError):
+                raise self.failure  # a failure the agent diagnosed itself: its own message
             if self.failure is not None:
                 raise RunError(f"{self.name}: internal error in a callback: {self.failure!r}",
                                agent=self.name, step=self.last_step)

@@ -12,9 +12,17 @@ agents can be its neighbours in which graph (``model.graphs``). Each step k it
    ``graphs.neighbours`` order: the simulator's step (G = 1), so the values are its values; then
    goes on with step k+1 once the clock's grant allows it.
 
+Under a fault plan the grants carry each step's dropped and delayed links (``agents.links``):
+step k then waits for and sums only the kept in-links, in the same order, and reads w_j(k - d)
+(x0(k - d)) on a delayed one -- the simulator's step under the same realization. A run with
+delays (``delays=True``) subscribes to every graph's key of each possible neighbour and keeps the
+states of the last ``MAX_DELAY`` steps, since w_j(k - d) went out under graph sigma(k - d); the
+states it hears there that no step needs are let go uncounted (they are no fault).
+
 Where it decides which neighbours to read: ``_accept`` (what a received state may be used for)
 and ``_pump`` (which states step k needs). Anything else that arrives is dropped and counted per
-reason (``messages.DROP_REASONS``); the counts go to the clock in the final ``Report``.
+reason (``messages.DROP_REASONS``; a state on a link the plan drops at its step is
+"link_dropped"); the counts go to the clock in the final ``Report``.
 All the work happens inside the subscriber callbacks (under one lock), on the thread that
 received the message: no thread hand-off.
 """
@@ -24,7 +32,9 @@ from __future__ import annotations
 import numpy as np
 
 from poscon.agents.base import AgentBase
-from poscon.shared.errors import ProtocolError
+from poscon.agents.links import StepLinks, own_rows, step_links
+from poscon.shared.errors import ProtocolError, RunError
+from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.gains import FollowerGains
 from poscon.shared.model.graphs import neighbours, out_neighbours, possible_neighbours
 from poscon.shared.model.scenario import Scenario
@@ -34,7 +44,7 @@ from poscon.shared.sim import laws
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_WINDOW, RecordBlock
+from poscon.shared.wire.messages import MAX_WINDOW, Grant, RecordBlock
 
 _EMPTY: dict = {}
 
@@ -45,7 +55,8 @@ class FollowerAgent(AgentBase):
     role = "follower"
 
     def __init__(self, sc: Scenario, gains: FollowerGains, mu: float, fid: int, bus: Bus, run_id: str,
-                 T: int, seed: int | None, deadline: float, *, time: TimeSource = SYSTEM_TIME) -> None:
+                 T: int, seed: int | None, deadline: float, *, delays: bool = False,
+                 time: TimeSource = SYSTEM_TIME) -> None:
         super().__init__(bus, run_id, T, deadline, time=time)
         f = sc.follower(fid)
         self.agent_id = fid
@@ -73,6 +84,10 @@ class FollowerAgent(AgentBase):
         self.w = np.zeros((1, sc.leader.n))
         self.out: laws.StepOut | None = None
         self.published = False
+        self.keep = MAX_DELAY if delays else 0
+        """Steps a received state is kept after its own: MAX_DELAY in a run with delays, else 0."""
+        self.links_at: dict[int, StepLinks] = {}
+        """step -> its in-links, for the steps where the plan drops or delays one (kept as sigma)."""
         self.inbox: dict[int, dict[tuple[int, int], np.ndarray]] = {}
         """step -> {(sender, graph of its key): w (1, n0)}."""
         self.lead: dict[int, np.ndarray] = {}
@@ -88,10 +103,11 @@ class FollowerAgent(AgentBase):
     def _declare(self) -> None:
         rid, fid = self.run_id, self.agent_id
         self.record_pub = self.bus.publisher(keys.record(rid, fid))
+        heard = frozenset().union(*self.outs)
         self.obs_pub = {p: self.bus.publisher(keys.observer(rid, fid, p))
-                        for p in range(self.n_graphs) if self.outs[p]}
+                        for p in range(self.n_graphs) if self.outs[p] or (self.keep and heard)}
         for p, nb in enumerate(self.nbrs):
-            for j in nb:
+            for j in (self.possible if self.keep else nb):
                 if j != keys.LEADER_ID:
                     self.bus.subscribe(keys.observer(rid, j, p), self._make_on_obs(j, p))
         if keys.LEADER_ID in self.possible:
@@ -120,33 +136,74 @@ class FollowerAgent(AgentBase):
         with self.lock:
             took = False
             for s, row in zip(b.steps, b.x0):
-                if self.k <= s < self.T and s not in self.lead:
+                if self.k - self.keep <= s < self.T and s not in self.lead:
                     self.lead[s] = row
                     took = True
             if took:
                 self._pump()
 
+    def _cut(self, j: int, s: int) -> bool:
+        """Whether the plan drops link j -> us at step s (known once sigma(s) is)."""
+        sl = self.links_at.get(s)
+        return sl is not None and j in sl.cut
+
+    def _read_at(self, j: int, p: int, s: int) -> bool:
+        """Whether step s (graph p) waited for w_j(s) itself (not dropped, not delayed)."""
+        sl = self.links_at.get(s)
+        return j in self.nbrs[p] if sl is None else (j, s) in sl.reads
+
     def _accept(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
-        """File w_j(s), sent for graph p, if it can be used; else count the drop. Holds the lock."""
-        if s < self.k:
-            q = self.sigma.get(s)  # None: too old to tell
-            self.drops.add("wrong_step" if q is None else "not_neighbour" if q != p else "duplicate")
-            return False
+        """File w_j(s), sent for graph p, while a step may use it; else count why not. A state of
+        a passed step on a link the plan dropped there is "link_dropped" (kept under delays: a
+        later step may read it); one heard only for delays that no step needs is let go uncounted.
+        States of steps still to come are filed as they are, and sorted out when their step is
+        taken (``_sort_out``). Holds the lock."""
         if s >= self.T or s > self.k + self.window:
             self.drops.add("wrong_step")
             return False
         q = self.sigma.get(s)
+        if s < self.k and q is None:
+            self.drops.add("wrong_step")  # too old to tell
+            return False
         if q is not None and q != p:
             self.drops.add("not_neighbour")  # sent for a graph that is not the one of step s
             return False
         box = self.inbox.get(s)
-        if box is None:
-            box = self.inbox[s] = {}
-        elif (j, p) in box:
+        if box is not None and (j, p) in box:
             self.drops.add("duplicate")
             return False
+        if s < self.k:  # its step has been taken
+            old = s < self.k - self.keep  # and no later step reads it (its box is gone)
+            if self._cut(j, s):
+                self.drops.add("link_dropped")  # the step went on without it, as planned
+            elif old and self._read_at(j, p, s):
+                self.drops.add("duplicate")  # the step waited for this state: a second copy
+            if old:
+                return False
+        if box is None:
+            box = self.inbox[s] = {}
         box[(j, p)] = w
         return True
+
+    def _take_faults(self, g: Grant) -> None:
+        """File the grant's drops and delays of our in-links, as ``StepLinks`` per step."""
+        if not g.drops and not g.delays:
+            return
+        cut, late = own_rows(g, self.agent_id)
+        if late and not self.keep:
+            e = RunError(f"{self.name}: the clock's fault plan delays links, and this follower was started "
+                         "without --delays (it keeps no earlier states)", agent=self.name, step=min(late))
+            self._fail(e)
+            raise e  # the grant is not used: no step may run without its delays
+        new = {k: step_links(self.nbrs[g.sigma[k - g.first]], k, cut.get(k, ()), late.get(k, {}))
+               for k in cut.keys() | late.keys() if k >= self.sigma_floor}
+        for k, sl in new.items():  # all or nothing: step_links raised before, if a row did not fit
+            self.links_at.setdefault(k, sl)  # a repeated step keeps what the first grant said, as sigma
+
+    def _forget_sigma(self, before: int) -> None:
+        for s in range(self.sigma_floor, before):
+            self.links_at.pop(s, None)
+        super()._forget_sigma(before)
 
     def _on_grant_locked(self) -> None:
         self.flush_every = max(1, self.window // 4)
@@ -164,6 +221,13 @@ class FollowerAgent(AgentBase):
             if k >= self.T:
                 break
             p = self.sigma[k]
+            sl = self.links_at.get(k) if self.links_at else None
+            if sl is not None:  # a planned fault on one of our in-links at step k
+                vals = self._gather(sl)
+                if vals is None:
+                    break
+                self._advance(k, p, sl.nb, vals)
+                continue
             box = self.inbox.get(k, _EMPTY)
             lead = self.lead.get(k)
             if lead is None and self.hears_leader[p]:
@@ -172,7 +236,8 @@ class FollowerAgent(AgentBase):
                 if key not in box:
                     break
             else:
-                self._advance(k, p, self.nbrs[p], box, lead)
+                nb = self.nbrs[p]
+                self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
                 continue
             break  # a neighbour's w(k) is still missing
         if self.nrec and (self.nrec >= self.flush_every or self.k > self.upto or self.k >= self.T):
@@ -207,18 +272,48 @@ class FollowerAgent(AgentBase):
         self.published = True
         self.last_step = k
 
-    def _advance(self, k: int, p: int, nb: tuple[int, ...], box: dict, lead: np.ndarray | None) -> None:
-        """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1).
-        w(k+1) is sent as soon as it exists, before the plant update (``on_w``)."""
-        for (j, q) in box:
-            if q != p or j not in nb:
-                self.drops.add("not_neighbour")  # arrived before sigma(k) was known
-        self.inbox.pop(k, None)
-        self.lead.pop(k, None)
+    def _gather(self, sl: StepLinks) -> list[np.ndarray] | None:
+        """The (1, n0) rows step k reads on its kept links (of step k, or k - d), or None while
+        one is missing."""
+        vals = []
+        for j, s in sl.reads:
+            if j == keys.LEADER_ID:
+                v = self.lead.get(s)
+                if v is None:
+                    return None
+                vals.append(v[None])
+            else:
+                v = self.inbox.get(s, _EMPTY).get((j, self.sigma[s]))
+                if v is None:
+                    return None
+                vals.append(v)
+        return vals
+
+    def _sort_out(self, k: int, p: int) -> None:
+        """Count what step k's box holds that it does not use: states that arrived before sigma(k)
+        (and its faults) were known."""
+        box = self.inbox.get(k)
+        if not box:
+            return
+        sl = self.links_at.get(k)
+        for (j, q) in list(box):
+            if q != p:
+                self.drops.add("not_neighbour")
+                del box[(j, q)]  # never read: a delayed read asks for (j, sigma(k))
+            elif sl is not None and j in sl.cut:
+                self.drops.add("link_dropped")
+
+    def _advance(self, k: int, p: int, nb: tuple[int, ...], vals: list[np.ndarray]) -> None:
+        """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1), from
+        the rows ``vals`` of the neighbours ``nb``. w(k+1) is sent as soon as it exists, before
+        the plant update (``on_w``)."""
+        self._sort_out(k, p)
+        self.inbox.pop(k - self.keep, None)
+        self.lead.pop(k - self.keep, None)
         self._forget_sigma(k + 1 - MAX_WINDOW)
         if nb:
             # one (1, n0) row per neighbour, in summation order: the simulator's sum, bit for bit
-            wv = laws.consensus_term(self.w, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
+            wv = laws.consensus_term(self.w, vals)
         else:
             wv = np.zeros_like(self.w)
         send = self._send_next if k + 1 <= self.upto else None

@@ -1,6 +1,6 @@
 """The agent programs of a distributed run: ``poscon follower`` and ``poscon leader``.
 
-    poscon follower SCENARIO --id I [--design FILE] [--steps T] [--seed S] [network flags]
+    poscon follower SCENARIO --id I [--design FILE] [--steps T] [--seed S] [--delays] [network flags]
     poscon leader SCENARIO [--steps T] [--seed S] [network flags]
 
 Each parses its flags, builds its state machine (``follower.FollowerAgent``,
@@ -21,6 +21,7 @@ from poscon.agents.leader import LeaderAgent
 from poscon.shared.cli.args import add_runtime_args, runtime_options
 from poscon.shared.errors import ScenarioError
 from poscon.shared.model.gains import Design, FollowerGains, read_design
+from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.load import load_scenario
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.transport.base import Bus
@@ -37,6 +38,10 @@ def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
         p.add_argument("--id", type=int, required=True, help="this follower's id")
         p.add_argument("--design", type=Path, default=None,
                        help="design.json to read the gains from (default: compute them here)")
+        p.add_argument("--delays", action="store_true",
+                       help="the clock's fault plan delays links: hear every graph's key of each possible "
+                            f"neighbour and keep their last {MAX_DELAY} states (implied by a scenario whose "
+                            "[[fault]] tables delay links)")
     p.add_argument("--steps", type=int, default=None, help="T (default: the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the initial states (default: the scenario's)")
     add_runtime_args(p)
@@ -85,8 +90,9 @@ def follower_main(argv: Sequence[str] | None = None) -> int:
         raise ScenarioError(sc.source, f"no follower with id {args.id} (ids: {list(sc.ids)})")
     T = planned_steps(sc, args.steps)
     gains, mu = _gains(sc, args.design, args.id)
+    delays = args.delays or (sc.faults is not None and sc.faults.has_delays)
     return run_agent(lambda bus: FollowerAgent(sc, gains, mu, args.id, bus, opts.run_id, T, args.seed,
-                                                opts.deadline), opts)
+                                                opts.deadline, delays=delays), opts)
 
 
 def leader_main(argv: Sequence[str] | None = None) -> int:

@@ -22,6 +22,7 @@ from poscon.agents.follower import FollowerAgent
 from poscon.agents.leader import LeaderAgent
 from poscon.coordinator.runtime.clock import Clock, ClockOptions
 from poscon.coordinator.runtime.recorder import Recorder
+from poscon.shared.model.fault_realization import FaultRealization, cut_record
 from poscon.shared.record.trajectory import Trajectory
 from poscon.shared.timesource import VirtualTime
 from poscon.shared.transport.base import Keyed, Payload, Presence, Pub
@@ -128,20 +129,25 @@ class MemoryRun:
 
     def __init__(self, sc, design, T: int, seed: int | None = None, *, window: int = 16, rate: float | None = None,
                  skip: tuple[int, ...] = (), deadline: float = 2.0, startup_timeout: float = STARTUP_TIMEOUT,
-                 cut_when: dict[int, Callable[[str, bytes], bool]] | None = None, sink=None) -> None:
+                 cut_when: dict[int, Callable[[str, bytes], bool]] | None = None, sink=None,
+                 faults: FaultRealization | None = None, delays: bool | None = None) -> None:
+        """``faults``: the run's fault realization (the clock sends it with its grants); the
+        followers keep earlier states (``delays``, default: whether it delays links)."""
         self.network = SettlingNetwork()
         self.time = self.network.time
-        self.sc, self.design, self.T, self.seed = sc, design, T, seed
-        self.recorder = Recorder(sc, T, sink)
+        self.sc, self.design, self.T, self.seed, self.faults = sc, design, T, seed, faults
+        self.recorder = Recorder(sc, T, sink, faults=faults)
         self.clock_bus = self.network.bus()
         self.clock = Clock(sc, self.clock_bus, RID, T, seed, deadline=deadline, recorder=self.recorder,
                            options=ClockOptions(window=window, rate=rate, startup_timeout=startup_timeout),
-                           time=self.time)
+                           time=self.time, faults=faults)
+        if delays is None:
+            delays = faults is not None and faults.has_delays
         cut_when = cut_when or {}
         self.buses = {a: self.network.bus(cut_when.get(a)) for a in (0, *sc.ids) if a not in skip}
         self.agents = [LeaderAgent(sc, self.buses[0], RID, T, seed, deadline, time=self.time)] if 0 in self.buses else []
         self.agents += [FollowerAgent(sc, design.for_follower(f.id), design.mu, f.id, self.buses[f.id], RID, T, seed,
-                                      deadline, time=self.time) for f in sc.followers if f.id in self.buses]
+                                      deadline, delays=delays, time=self.time) for f in sc.followers if f.id in self.buses]
         self.results: dict[int, int | BaseException] = {}
         """agent id -> the exit code its ``wait`` returned, or what it raised."""
 
@@ -192,8 +198,11 @@ def assert_prefix_of(got: Trajectory, ref: Trajectory) -> None:
     K = got.steps
     a, b = got.arrays(), ref.arrays()
     assert set(a) == set(b)
+    cut = {} if ref.faults is None else cut_record(ref.faults, K)  # fault rows of the steps < K
     for key, want in b.items():
-        if want.ndim and key not in ("graph_names",):
+        if key in cut:
+            want = cut[key]
+        elif want.ndim and key not in ("graph_names",):
             want = want[:K] if key == "sigma" or key.startswith("u_") else want[:K + 1]
         assert a[key].dtype == want.dtype, key
         np.testing.assert_array_equal(a[key], want, err_msg=key, strict=True)

@@ -236,3 +236,30 @@ def test_the_simulated_observer_stays_within_the_bound(A0, crash):
     measured = observer_error_norm(X0[-1] - W[-1], np.ones(3))
     assert isinstance(b, ErrorBound) and within_bound(measured, b)
     assert measured >= 0.5 * b.bound  # the bound is tight, not merely true (FAULTS-THEORY.md: within a few %)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1), st.integers(1, 6), st.integers(1, 60), st.sampled_from([10 ** 6, 40]))
+def test_batched_product_equals_the_step_by_step_one(seed, N, T, floats):
+    """The batched tree product (small N) against one sparse step at a time, over random drops and
+    a crash, in one block or in blocks of a few steps (BATCH_FLOATS lowered)."""
+    import poscon.shared.theory.bounds as bounds
+
+    sc, real, _, rng = random_drops(seed, N, T)
+    arrays = dict(real.arrays())
+    i, a = int(rng.integers(1, N + 1)), int(rng.integers(0, T))
+    arrays["fault_absent"] = np.array([[i, a, min(T, a + int(rng.integers(1, 10)))]])
+    keep = ~np.isin(arrays["fault_drops"][:, 1], [i]) & ~np.isin(arrays["fault_drops"][:, 2], [i])
+    arrays["fault_drops"] = arrays["fault_drops"][keep]  # as recorded: no drop rows for an absent follower
+    real = realization_from_arrays(arrays, sc, real.sigma)
+    f = bounds._Factors(real, sc, float(rng.uniform(0.1, 1.0)) * own_nonneg_bound(sc))
+    saved, bounds.BATCH_FLOATS = bounds.BATCH_FLOATS, floats
+    try:
+        log_phi, log_ps = bounds._log_norms_batched(f, per_step=True)
+    finally:
+        bounds.BATCH_FLOATS = saved
+    want = bounds._log_norm_dense(f, range(T))
+    want_ps = sum(bounds._log_norm_dense(f, range(k, k + 1)) for k in range(T))
+    assert log_phi == pytest.approx(want, rel=EXACT_RTOL, abs=1e-9) or log_phi == want == -math.inf
+    assert log_ps == pytest.approx(want_ps, rel=EXACT_RTOL, abs=1e-9) or log_ps == want_ps == -math.inf
+    assert bounds._log_norms_batched(f, per_step=False)[1] is None

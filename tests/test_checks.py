@@ -119,3 +119,22 @@ def test_each_violation_is_caught(violate, expected):
     got = {(c.id, c.agent) for c in r.failed()}
     assert expected <= got, got
     assert ("follower.nonnegative", 1) in got or violate != "nonnegative"
+
+
+def test_gains_hint_says_why_a_run_looks_failed():
+    from poscon.shared.theory.checks import gains_hint
+    from poscon.shared.theory.design import resolve_design
+
+    paper = load_scenario("paper")
+    hint = gains_hint(paper, resolve_design(paper))
+    assert hint.startswith("why: the published gains of followers 1, 2, 3, 4 violate the paper's hypotheses")
+    assert "`poscon check paper`" in hint and "`paper-repaired`" in hint and "\n" not in hint
+    # the gains the hint blames are exactly those whose gains.* checks fail
+    blamed = {c.agent for c in run_checks(paper).failed() if c.id.startswith("gains.")}
+    assert blamed == {1, 2, 3, 4}
+    repaired = load_scenario("paper-repaired")
+    assert gains_hint(repaired, resolve_design(repaired)) is None
+    broken = generate_scenario(6, seed=4, violate="stabilizable")  # no admissible K1 for follower 1
+    hint = gains_hint(broken, resolve_design(broken))
+    assert hint.startswith("why: the best-effort gains of follower 1 violate") and "-repaired" not in hint
+    assert "`poscon check SCENARIO`" in hint  # generated in memory: no file to name

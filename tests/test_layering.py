@@ -10,7 +10,9 @@
 from __future__ import annotations
 
 import json
+import os
 import pkgutil
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -45,10 +47,25 @@ def tops(names: set[str]) -> set[str]:
     return {m.split(".")[0] for m in names}
 
 
-def test_import_contracts_hold():
-    """import-linter over the installed package, with the contracts of pyproject.toml."""
+def assemble(tmp: Path) -> Path:
+    """The ``poscon`` package as installed (coordinator/api/ is ``poscon``, the code folders its
+    sub-packages), copied into ``tmp``: import-linter reads a package from one directory tree, which
+    an editable install does not have (its sub-packages are mapped from other folders)."""
+    skip = shutil.ignore_patterns("__pycache__", "*.pyc")
+    pkg = tmp / "poscon"
+    shutil.copytree(ROOT / "coordinator" / "api", pkg, ignore=skip)
+    for folder in ("shared", "agents"):
+        shutil.copytree(ROOT / folder, pkg / folder, ignore=skip)
+    shutil.copytree(ROOT / "coordinator", pkg / "coordinator", ignore=shutil.ignore_patterns("__pycache__", "api"))
+    return tmp
+
+
+def test_import_contracts_hold(tmp_path):
+    """import-linter on the source tree, with the contracts of pyproject.toml."""
+    tree = assemble(tmp_path)
     cp = subprocess.run([str(Path(sys.executable).with_name("lint-imports")), str(ROOT / "pyproject.toml"),
-                         "--no-cache"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                         "--no-cache"], capture_output=True, text=True, timeout=300, cwd=tree,
+                        env={**os.environ, "PYTHONPATH": str(tree)})
     assert cp.returncode == 0 and " 0 broken" in cp.stdout, cp.stdout[-4000:] + cp.stderr[-2000:]
 
 

@@ -44,3 +44,38 @@ def test_missing_directory_and_fresh_names(tmp_path):
     first.mkdir()
     second = default_run_dir("simulate", "paper", tmp_path)
     assert second != first and not second.exists()
+
+
+def test_a_faulty_run_keeps_its_plan_and_realization(tmp_path, paper):
+    import numpy as np
+
+    from poscon.shared.model.fault_realization import RECORD_KEYS, realize
+    from poscon.shared.model.faults import parse_faults
+    from poscon.shared.model.scenario import Graph
+    from poscon.shared.model.seeded import switching_signal
+    from poscon.shared.record.rundir import faults_from_run_dir
+
+    plan = parse_faults([{"kind": "bernoulli", "links": "all", "p": 0.4},
+                         {"kind": "crash", "agent": 4, "step": 6, "restart_after": 5}], "plan.toml", paper)
+    sc = paper.replace(faults=plan)
+    design = hand_design(sc, 0.3)
+    real = realize(plan, sc, switching_signal(sc, 30, 4), 4)
+    traj = simulate(sc, design, steps=30, seed=4, faults=real)
+    summary = write_run_dir(tmp_path, sc, design, traj, extra_summary={"faults": {"drops": len(real.drops)}}, seed=4)
+    assert json.loads((tmp_path / "summary.json").read_text())["faults"] == {"drops": len(real.drops)} == summary["faults"]
+    with np.load(tmp_path / "trajectory.npz") as z:
+        for key in RECORD_KEYS:
+            assert_array_equal(z[key], real.arrays()[key])
+            assert z[key].dtype == np.int64
+    sc2, _, back = read_run_dir(tmp_path)
+    assert sc2.faults.faults == plan.faults
+    for key in RECORD_KEYS:
+        assert_array_equal(back.faults[key], real.arrays()[key])
+    again = faults_from_run_dir(tmp_path, sc2, back.sigma)
+    for key in RECORD_KEYS:
+        assert_array_equal(again.arrays()[key], real.arrays()[key])
+    # the record checked against the scenario it is replayed with: named file, array and row
+    other = paper.with_changes(graphs=(paper.graphs[0], Graph("G2", (), (1,))))
+    with pytest.raises(ScenarioError) as e:
+        faults_from_run_dir(tmp_path, other, back.sigma)
+    assert e.value.where.startswith(str(tmp_path / "trajectory.npz")) and "not in use" in e.value.problem

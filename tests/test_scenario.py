@@ -205,3 +205,142 @@ def test_defaults_of_optional_sections():
 def test_more_bad_files(old, new, needles):
     assert old in GOOD, old
     rejected(GOOD.replace(old, new, 1), *needles)
+
+
+# ---- [[fault]] tables and what-if variants (issues 10, 11) --------------------------------------
+
+FAULTS = """
+[[fault]]
+kind = "bernoulli"
+links = "all"
+both = true
+p = 0.3
+[[fault]]
+kind = "drop"
+links = [[0, 1], [2, 1]]
+from = 2
+to = 8
+[[fault]]
+kind = "gilbert"
+links = [[1, 2]]
+p_enter = 0.1
+p_exit = 0.6
+loss = 0.9
+[[fault]]
+kind = "delay"
+links = [[1, 2]]
+both = true
+d = 4
+to = 9
+[[fault]]
+kind = "crash"
+agent = 2
+step = 3
+restart_after = 4
+[[fault]]
+kind = "crash"
+agent = 1
+step = 7
+[[fault]]
+kind = "freeze"
+agent = 1
+step = 1
+seconds = 0.25
+"""
+
+
+def test_fault_tables_parse_with_the_scenario_and_round_trip():
+    from poscon.shared.model.faults import Bernoulli, Crash, Delay, Drop, Freeze, Gilbert
+
+    sc = loads_scenario(GOOD + FAULTS, SRC)
+    f = sc.faults.faults
+    assert sc.faults.source == SRC and [type(x) for x in f] == [Bernoulli, Drop, Gilbert, Delay, Crash, Crash, Freeze]
+    assert f[1] == Drop(number=2, links=((0, 1), (2, 1)), both=False, start=2, stop=8)
+    assert f[3].links == ((1, 2), (2, 1)) and f[5].restart_after is None
+    _same(sc, loads_scenario(dumps_scenario(sc), "again.toml"))
+    for text in (dumps_scenario(sc), dumps_scenario(sc, resolve_random=True)):  # a run directory's copy too
+        back = loads_scenario(text, "again.toml")
+        assert back.faults.faults == f and back.faults.source == "again.toml"
+    assert loads_scenario(GOOD, SRC).faults is None and "[[fault]]" not in dumps_scenario(loads_scenario(GOOD, SRC))
+
+
+@pytest.mark.parametrize("old,new,needles", [
+    ('links = [[0, 1], [2, 1]]', 'links = [[0, 2], [2, 7]]', ("fault #2 (drop): links", "unknown agent 7")),
+    ('links = [[0, 1], [2, 1]]', 'links = [[0, 1], [2, 2]]', ("fault #2 (drop): links", "self-loop")),
+    ("p = 0.3", "p = 1.3", ("fault #1 (bernoulli): p", "[0, 1]")),
+    ("d = 4", "d = 99", ("fault #4 (delay): d", "beyond the maximum")),
+    ("agent = 2", "agent = 0", ("fault #5 (crash): agent", "leader")),
+    ("from = 2\nto = 8", "from = 8\nto = 2", ("fault #2 (drop): to", "reversed")),
+])
+def test_bad_fault_tables_in_a_scenario_name_file_fault_and_field(old, new, needles):
+    text = GOOD + FAULTS
+    assert old in text, old
+    with pytest.raises(ScenarioError) as e:
+        loads_scenario(text.replace(old, new, 1), SRC)
+    assert str(e.value).startswith(SRC) and all(n in str(e.value) for n in needles), str(e.value)
+
+
+def test_replace_makes_validated_what_if_variants():
+    import numpy as np
+
+    from poscon.shared.model.faults import parse_faults
+    from poscon.shared.model.scenario import Follower, Graph, Switching
+
+    sc = loads_scenario(GOOD, SRC)
+    a = sc.replace(mu=0.1)
+    assert a.mu == 0.1 and sc.mu == 0.2 and a.source == SRC
+    _same(a, sc.with_changes(mu=0.1))
+    b = sc.replace(steps=500, seed=3)
+    assert (b.steps, b.seed) == (500, 3)
+    # a follower of a known id is replaced, a new one added (and the arrays come back frozen)
+    f2 = Follower(id=2, A=np.array([[0.1, 0.0], [0.0, 0.3]]), B=np.array([[1.0], [0.0]]), C=np.array([[1.0, 0.0]]))
+    c = sc.replace(follower=f2)
+    assert c.ids == (1, 2) and c.follower(2).A[1, 1] == 0.3 and not c.follower(2).A.flags.writeable
+    d = sc.replace(follower=Follower(id=9, A=np.eye(1), B=np.eye(1), C=np.eye(1)))
+    assert d.ids == (1, 2, 9)
+    # a graph of a known name is replaced, a new one added and used once switching names it
+    e = sc.replace(graph=Graph(name="G2", arcs=((1, 2),), leader=(1,)))
+    assert e.graphs[1].arcs == ((1, 2),) and e.graphs[1].leader == (1,)
+    g3 = Graph(name="G3", arcs=((1, 2), (2, 1)), leader=(1, 2))
+    f = sc.replace(graph=g3, switching=Switching("periodic", 1, ("G3",)))
+    assert [g.name for g in f.graphs] == ["G1", "G2", "G3"] and switching_signal(f, 3).tolist() == [2, 2, 2]
+    plan = parse_faults([{"kind": "bernoulli", "links": "all", "p": 0.5}], "plan.toml", sc)
+    g = sc.replace(faults=plan)
+    assert g.faults.faults == plan.faults and g.faults.source == "plan.toml"
+    assert loads_scenario(dumps_scenario(g), "x.toml").faults.faults == plan.faults
+    assert g.replace(faults=None).faults is None
+
+
+@pytest.mark.parametrize("changes,needles", [
+    ({"mu": -1}, ("bad.toml: mu", "positive number")),
+    ({"steps": 0}, ("bad.toml: steps", ">= 1")),
+    ({"steps": "many"}, ("bad.toml: steps", "expected an integer")),
+    ({"controller": "pid"}, ("bad.toml: controller",)),
+    ({"mux": 0.1}, ("bad.toml: replace", "unknown field 'mux'")),
+    ({"follower": "x"}, ("bad.toml: replace", "follower= expects a Follower")),
+    ({"faults": 3}, ("bad.toml: replace", "faults= expects a FaultPlan")),
+    ({"mu": object()}, ("bad.toml: replace", "cannot write")),
+])
+def test_a_bad_what_if_raises_what_the_file_would(changes, needles):
+    sc = loads_scenario(GOOD, SRC)
+    with pytest.raises(ScenarioError) as e:
+        sc.replace(**changes)
+    assert all(n in str(e.value) for n in needles), str(e.value)
+
+
+def test_a_what_if_that_breaks_the_rest_is_named_like_the_file():
+    import numpy as np
+
+    from poscon.shared.model.faults import parse_faults
+    from poscon.shared.model.scenario import Follower, Graph
+
+    sc = loads_scenario(GOOD, SRC)
+    bad_B = Follower(id=2, A=np.eye(2), B=np.ones((3, 1)), C=np.ones((1, 2)))
+    with pytest.raises(ScenarioError, match="bad.toml: follower 2: B: expected shape"):
+        sc.replace(follower=bad_B)
+    with pytest.raises(ScenarioError, match="bad.toml: graph 'G1': edges: entry 0 \\[1, 7\\]: unknown agent 7"):
+        sc.replace(graph=Graph(name="G1", arcs=((1, 7), (7, 1)), leader=(1,)))
+    # a plan made for the original checked against the variant: the plan's file is named
+    plan = parse_faults([{"kind": "drop", "links": [[0, 2]]}], "plan.toml", sc)
+    with pytest.raises(ScenarioError, match="plan.toml: fault #1 \\(drop\\): links: .*0 -> 2 exists in no graph"):
+        sc.replace(graph=Graph(name="G2", arcs=((1, 2), (2, 1)), leader=(1,)), faults=plan)

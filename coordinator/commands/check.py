@@ -1,4 +1,4 @@
-"""``poscon check SCENARIO [--json] [--design FILE]``: every hypothesis of the paper, with evidence.
+"""``poscon check SCENARIO [--json] [--design FILE] [--faults PLAN]``: every hypothesis of the paper, with evidence.
 
 Exit code 0 when every required check passes, 1 when any fails, 2 for invalid input.
 """
@@ -22,21 +22,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", type=Path, help="audit the gains and mu of this design.json instead")
     p.add_argument("--method", choices=["lp", "paper-lmi"], default="lp",
                    help="how gains missing from the scenario are designed for the audit (default lp)")
+    p.add_argument("--faults", type=Path, metavar="PLAN",
+                   help="also check this fault plan ([[fault]] tables; default: the scenario's own)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from poscon.shared.theory.checks import run_checks
-    from poscon.shared.model.gains import read_design
-    from poscon.shared.model.load import load_scenario
+    import poscon
 
-    sc = load_scenario(args.scenario)
-    design = read_design(args.design, sc) if args.design is not None else None
-    report = run_checks(sc, design, design_source=f"design file {args.design}" if args.design else "",
-                        method=args.method)
+    report = poscon.check(args.scenario, args.design, faults=args.faults, method=args.method)
     if args.json:
-        json.dump(report.to_json(), sys.stdout, indent=2)
+        json.dump(report.to_dict(), sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
         print(report.format_table())

@@ -15,6 +15,9 @@ from typing import Sequence
 
 from poscon.shared.cli.exits import EXIT_OK
 
+SHOWN = 20
+"""Followers listed in the summary; the rest are counted."""
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="poscon design", description=__doc__,
@@ -32,26 +35,25 @@ def _summary(sc, d) -> str:
 
     lines = [f"design {sc.name}: method {d.method}, mu = {d.mu:.6g}, {len(d.followers)} followers"]
     shown = sorted(d.followers.items())
-    for fid, g in shown[:20]:
+    for fid, g in shown[:SHOWN]:
         f = sc.follower(fid)
         r1 = spectral_radius(f.A + f.B @ g.K1)
         r3 = spectral_radius(f.A - g.K3 @ f.C)
         lines.append(f"  follower {fid} ({g.source}): rho(A+BK1) = {r1:.4g}, rho(A-K3C) = {r3:.4g}, "
                      f"K1 = {g.K1.round(4).tolist()}, K3 = {g.K3.round(4).T.tolist()}^T, K2 = {g.K2.round(4).tolist()}")
-    if len(shown) > 20:
-        lines.append(f"  ... {len(shown) - 20} more")
+    if len(shown) > SHOWN:
+        lines.append(f"  ... {len(shown) - SHOWN} more")
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from poscon.shared.theory.design import design_scenario
-    from poscon.shared.model.gains import write_design
-    from poscon.shared.model.load import load_scenario
+    import poscon
+    from poscon.coordinator.commands.progress import ProgressBar
 
-    sc = load_scenario(args.scenario)
-    d = design_scenario(sc, method=args.method, keep_given=args.keep_given)
-    write_design(d, args.output)
+    sc = poscon.load(args.scenario)
+    d = poscon.design(sc, method=args.method, keep_given=args.keep_given, out=args.output,
+                      progress=ProgressBar(f"design {sc.name}"))
     print(_summary(sc, d))
     print(f"wrote {args.output}")
     return EXIT_OK

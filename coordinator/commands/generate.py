@@ -7,8 +7,11 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from poscon.shared import atomic
+from poscon._inputs import named_as
 from poscon.shared.errors import ScenarioError
+
+FLAGS = {"graphs": "--graphs", "steps": "--steps", "dwell": "--dwell", "seed": "--seed", "sizes": "--sizes"}
+"""API argument -> the flag that sets it, for error messages (``followers`` is positional)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -25,27 +28,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="break this one hypothesis on purpose (for testing checks)")
     p.add_argument("-o", "--output", type=Path, help="TOML file to write (default: standard output)")
     a = p.parse_args(argv)
-    for name in ("followers", "graphs", "steps", "dwell"):
-        if getattr(a, name) < 1:
-            raise ScenarioError(f"--{name}" if name != "followers" else "followers", "must be >= 1")
-    if a.seed < 0:
-        raise ScenarioError("--seed", "must be >= 0")
     try:
         sizes = tuple(int(s) for s in a.sizes.split(","))
     except ValueError:
         raise ScenarioError("--sizes", f"expected comma-separated integers, found {a.sizes!r}") from None
-    if not sizes or min(sizes) < 1 or max(sizes) > 20:
-        raise ScenarioError("--sizes", "each size must be between 1 and 20")
-    from poscon.shared.theory.generate import generate_scenario
-    from poscon.shared.model.dump import dumps_scenario
+    import poscon
 
-    sc = generate_scenario(a.followers, seed=a.seed, sizes=sizes, n_graphs=a.graphs, steps=a.steps,
-                           dwell=a.dwell, controller=a.controller, switching=a.switching, violate=a.violate)
-    text = dumps_scenario(sc)
+    with named_as(FLAGS):
+        sc = poscon.generate(a.followers, seed=a.seed, sizes=sizes, graphs=a.graphs, steps=a.steps, dwell=a.dwell,
+                             switching=a.switching, controller=a.controller, violate=a.violate, out=a.output)
     if a.output is None:
-        sys.stdout.write(text)
+        from poscon.shared.model.dump import dumps_scenario
+
+        sys.stdout.write(dumps_scenario(sc))
     else:
-        atomic.write_text(a.output, text)
         print(f"wrote {a.output}: {sc.N} followers, {len(sc.graphs)} graphs, sizes {sorted({f.n for f in sc.followers})}",
               file=sys.stderr)
     return 0

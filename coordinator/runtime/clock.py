@@ -19,6 +19,10 @@ clock feeds. What it guarantees:
   previous one completed (or an agent's token disappears), the run is aborted: the clock sends
   End naming the agent and the step, every agent exits, and the record up to the last complete
   step is written (``summary.json`` says ``"status": "aborted"`` and why).
+- **Faults.** Under a fault plan the clock holds its realization (drawn once for the run's
+  sigma and seed, ``runtime.faults``) and each grant carries the drops and delays of the steps it
+  opens, as sigma; the followers apply them (``agents.links``), so the run is the simulator's
+  under the same plan. A grant carries at most ``MAX_GRANT_FAULTS`` rows (fewer steps if need be).
 - **Heartbeat.** With nothing new to grant, the clock repeats its grant every
   ``messages.heartbeat_period(deadline)``, so waiting agents know it is alive.
 
@@ -36,8 +40,10 @@ from typing import Callable
 
 import numpy as np
 
+from poscon.coordinator.runtime.faults import PlannedFaults
 from poscon.coordinator.runtime.recorder import Outcome, Recorder
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
+from poscon.shared.model.fault_realization import FaultRealization
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import switching_signal
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
@@ -96,17 +102,21 @@ class Clock:
 
     def __init__(self, sc: Scenario, bus: Bus, run_id: str, T: int, seed: int | None, *, deadline: float,
                  options: ClockOptions = ClockOptions(), recorder: Recorder | None = None,
-                 time: TimeSource = SYSTEM_TIME, on_progress: Callable[[int, int], None] | None = None) -> None:
+                 time: TimeSource = SYSTEM_TIME, on_progress: Callable[[int, int], None] | None = None,
+                 faults: FaultRealization | None = None) -> None:
+        """``faults``: the run's fault realization (``runtime.faults.run_realization``), given to
+        the recorder as well (a recorder made here gets it)."""
         self.sc, self.bus, self.run_id, self.T, self.seed = sc, bus, run_id, T, seed
         self.deadline, self.rate, self.startup_timeout = deadline, options.rate, options.startup_timeout
         self.window = options.grant_window
         self.half = max(1, self.window // 2)
         self.time, self.on_progress = time, on_progress
-        self.recorder = recorder if recorder is not None else Recorder(sc, T)
+        self.recorder = recorder if recorder is not None else Recorder(sc, T, faults=faults)
         self.shapes = self.recorder.shapes
         self.agents: tuple[int, ...] = (keys.LEADER_ID, *sc.ids)
         self.col = {a: c for c, a in enumerate(self.agents)}
         self.sigma = switching_signal(sc, T, seed)
+        self.faults = None if faults is None else PlannedFaults(faults, sc, T, self.sigma)
         # which agents delivered each open step: a ring over the at most W open steps
         self.ring = MAX_WINDOW + 1
         self.got = np.zeros((self.ring, len(self.agents)), dtype=bool)
@@ -211,19 +221,22 @@ class Clock:
         upto = min(self.T, self.last_complete + self.window)
         if self.rate is not None and again:
             upto = self.upto
+        first = self.last_complete + 1
+        if self.faults is not None:
+            upto = self.faults.limit(first, upto)
         if upto <= self.upto and self.grants_sent and not again:
             return
         self.t_grant = self.time.monotonic()
-        first = self.last_complete + 1
         last_sigma = min(upto, self.T - 1)
         sig = tuple(int(p) for p in self.sigma[first:last_sigma + 1])
+        drops, delays = ((), ()) if self.faults is None or last_sigma < first else self.faults.rows(first, last_sigma)
         new = max(first, self.upto + 1)
         if new <= last_sigma:
             self.recorder.granted(new, sig[new - first:])
         self.upto = upto
         self.grants_sent += 1
         self.grant_pub.put(codec.encode(Grant(run_id=self.run_id, upto=upto, first=first, sigma=sig,
-                                              window=self.window)))
+                                              window=self.window, drops=drops, delays=delays)))
 
     def _take(self, a: int, s: int) -> bool:
         """Whether agent a's state of step s belongs to the run (else it is counted). Lock held."""

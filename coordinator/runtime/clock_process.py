@@ -1,6 +1,7 @@
-"""The clock program: ``poscon clock SCENARIO [--rate HZ] [--out DIR] [--window W] [flags]``.
+"""The clock program: ``poscon clock SCENARIO [--rate HZ] [--out DIR] [--window W] [--faults PLAN] [flags]``.
 
-It parses the flags, loads the scenario and the design, opens the Rerun sink (unless ``--rerun
+It parses the flags, loads the scenario, the fault plan (``--faults``, else the scenario's own
+``[[fault]]`` tables; realized once for the run's sigma and seed) and the design, opens the Rerun sink (unless ``--rerun
 off``, which never imports rerun), runs the ``clock.Clock`` on one Zenoh session, and writes the
 run directory through the ``recorder.Recorder`` -- on success, on abort and on Ctrl-C. A Rerun
 output that failed (``RerunSink.failures``, e.g. a ``run.rrd`` that could not be written) is an
@@ -17,6 +18,7 @@ from typing import Any, Sequence
 
 from poscon.agents.process import planned_steps
 from poscon.coordinator.runtime.clock import DEFAULT_WINDOW, Clock, ClockOptions
+from poscon.coordinator.runtime.faults import run_plan, run_realization
 from poscon.coordinator.runtime.recorder import Recorder, runtime_summary
 from poscon.coordinator.viz.options import RerunOptions, add_rerun_args, options_from_args
 from poscon.shared.cli.args import add_runtime_args, runtime_options
@@ -46,6 +48,9 @@ def clock_parser(prog: str = "poscon clock") -> argparse.ArgumentParser:
                    help=f"grant window W in 1..{MAX_WINDOW} (1 = strict lock-step; default {DEFAULT_WINDOW})")
     p.add_argument("--startup-timeout", type=float, default=STARTUP_TIMEOUT, metavar="S",
                    help=f"seconds to wait for every agent (default {STARTUP_TIMEOUT:g})")
+    p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
+                   help="fault plan (TOML [[fault]] tables) to apply, instead of the scenario's own; "
+                        "followers need --delays if it delays links")
     p.add_argument("--progress", action="store_true", help="print 'progress K T' lines on stdout")
     add_runtime_args(p)
     add_rerun_args(p)
@@ -80,6 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sc = load_scenario(args.scenario)
     T = planned_steps(sc, args.steps)
     pacing = ClockOptions(window=args.window, rate=args.rate, startup_timeout=args.startup_timeout)
+    plan = run_plan(sc, args.faults)
+    faults = None if plan is None else run_realization(plan, sc, T, args.seed)
     if args.design is not None:
         design = read_design(args.design, sc)
     else:
@@ -89,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sink = open_sink(options_from_args(args, out), sc, design,
                      {"scenario": sc.name, "N": sc.N, "mu": design.mu, "controller": sc.controller,
                       "run_id": opts.run_id, "steps": T})
-    recorder = Recorder(sc, T, sink)
+    recorder = Recorder(sc, T, sink, faults=faults)
     stop = threading.Event()
     failures: list[str] = []
     try:
@@ -100,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     # the agents start now: Rerun's start-up (import, connect) overlaps theirs, not step 0
                     sink.ready(SINK_READY_WAIT)
                 clock = Clock(sc, bus, opts.run_id, T, args.seed, deadline=opts.deadline, options=pacing,
-                              recorder=recorder, on_progress=_print_progress if args.progress else None)
+                              recorder=recorder, on_progress=_print_progress if args.progress else None,
+                              faults=faults)
                 sig.also_wake(clock.wake)
                 clock.start()
                 quiet_gc()

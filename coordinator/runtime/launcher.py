@@ -1,7 +1,9 @@
-"""``poscon run [SCENARIO] [--out DIR] [--steps T] [--seed S] ...``: a whole distributed run on this machine.
+"""``poscon run [SCENARIO] [--out DIR] [--steps T] [--seed S] [--faults PLAN] ...``: a whole distributed run on this machine.
 
-1. loads the scenario (default ``paper``), computes the design once (``resolve_design``) and writes
-   it to ``DIR/design.json``: every process reads its gains from there;
+1. loads the scenario (default ``paper``) and the fault plan (``--faults``, else the scenario's
+   ``[[fault]]`` tables: a bad or unsupported plan ends here, exit 2, nothing started), computes
+   the design once (``resolve_design``) and writes it to ``DIR/design.json``: every process reads
+   its gains from there; the clock realizes the plan and sends it with its grants;
 2. starts the clock (listening on a fresh Unix socket in a private directory, ``--transport
    unix``, the default on Linux, or on a free loopback port, ``--transport tcp``, retried on
    another if that one is taken meanwhile), waits for it to listen, then the leader and every
@@ -42,6 +44,7 @@ from typing import IO, Sequence
 
 from poscon.agents.process import planned_steps
 from poscon.coordinator.runtime.clock import ClockOptions
+from poscon.coordinator.runtime.faults import run_plan
 from poscon.coordinator.viz.options import add_rerun_args, options_from_args, rerun_argv
 from poscon.shared.cli.args import add_process_args, process_kwargs
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
@@ -82,6 +85,10 @@ class RunPlan:
     quiet: bool
     transport: str = DEFAULT_TRANSPORT
     """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
+    faults: Path | None = None
+    """The fault plan file the clock applies (absolute), or None: the scenario's own, if any."""
+    delays: bool = False
+    """Whether the run's plan delays links (the followers then keep earlier states: ``--delays``)."""
 
     @property
     def run_id(self) -> str:
@@ -165,7 +172,7 @@ class Launch:
         for attempt in range(PORT_ATTEMPTS):
             ep = self._endpoint(f"clock{attempt}")
             argv = ["clock", pl.scenario_arg, "--design", str(pl.out / "design.json"), "--out", str(pl.out),
-                    "--progress", *pl.pacing.argv(),
+                    "--progress", *pl.pacing.argv(), *(["--faults", str(pl.faults)] if pl.faults else []),
                     *self._common(listen=(ep,), mode="router" if pl.mode == "router" else "peer"), *pl.rerun_argv]
             if self.pgid is not None:  # a previous attempt failed: start a fresh group
                 self.pgid = None
@@ -209,7 +216,7 @@ class Launch:
         design = str(pl.out / "design.json")
         for f in pl.sc.followers:
             self._spawn(f"follower {f.id}", ["follower", pl.scenario_arg, "--id", str(f.id), "--design", design,
-                                             *net(f"follower{f.id}")])
+                                             *(["--delays"] if pl.delays else []), *net(f"follower{f.id}")])
 
     # -- run -----------------------------------------------------------------------------------
 
@@ -320,6 +327,9 @@ def run_parser() -> argparse.ArgumentParser:
                    help="how the local processes talk: unix (Unix-domain sockets, the default on Linux) "
                         "or tcp (loopback ports)")
     add_process_args(p)
+    p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
+                   help="fault plan (TOML [[fault]] tables: drop, bernoulli, gilbert, delay) sent with the "
+                        "clock's grants, instead of the scenario's own; equals poscon simulate --faults PLAN")
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
     p.add_argument("--startup-timeout", type=float, default=STARTUP_TIMEOUT, metavar="S",
                    help=f"seconds to wait for every agent to be present (default {STARTUP_TIMEOUT:g})")
@@ -333,6 +343,7 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     sc = load_scenario(args.scenario)
     path = Path(args.scenario)
     scenario_arg = str(path.resolve()) if path.is_file() else args.scenario
+    faults = run_plan(sc, args.faults)  # a bad plan names file, fault and field here, before any process
     runtime = RuntimeOptions(run_id=args.run_id or new_run_id(), deadline=float(args.deadline),
                              **process_kwargs(args))
     pacing = ClockOptions(rate=args.rate, startup_timeout=float(args.startup_timeout),
@@ -342,7 +353,9 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
     return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), steps=planned_steps(sc, args.steps),
                    seed=args.seed, pacing=pacing, runtime=runtime, mode=mode, rerun_argv=tuple(rerun_argv(args)),
-                   quiet=args.quiet, transport=args.transport)
+                   quiet=args.quiet, transport=args.transport,
+                   faults=None if args.faults is None else args.faults.resolve(),
+                   delays=faults is not None and faults.has_delays)
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:

@@ -6,9 +6,14 @@ leader's x0, and sigma(k) of every step it granted. The recorder
 
 - hands every newly completed range of steps to the sink (``RerunSink.log_block``: the rows as
   stored, no copy and no per-step dicts), when the clock says they are complete;
+- under a fault plan, keeps the realization's record arrays (``fault_drops``, ``fault_delays``,
+  ``fault_absent``: the effective graph of every step) for ``trajectory.npz``, cut to the steps
+  recorded, and marks on the sink each link leaving and rejoining the graph (``mark_link``) with
+  the block of the step where its state changes;
 - builds the ``Trajectory`` of the complete steps (``trajectory_from_rows``) and writes the run
   directory (``write_run_dir``, every file atomic), with the runtime part of ``summary.json``
-  (status, drops, timings) composed from the clock's ``Outcome``.
+  (status, drops, timings) composed from the clock's ``Outcome``, and under a plan the
+  ``"faults"`` object ``poscon simulate`` writes (``theory.fault_checks.fault_summary``).
 
 Storage is in chunks of ``CHUNK`` steps, allocated as steps arrive, so memory follows the steps
 recorded and not the T planned; the chunk is also the natural unit for writing a record out while
@@ -24,8 +29,10 @@ from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from poscon.coordinator.runtime.faults import link_changes
 from poscon.shared import atomic
 from poscon.shared.errors import RunError
+from poscon.shared.model.fault_realization import FaultRealization
 from poscon.shared.model.gains import Design
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.record.rows import NO_INPUT, Shapes
@@ -45,6 +52,8 @@ class BlockSink(Protocol):
 
     def log_block(self, first: int, sigma: Sequence[int] | np.ndarray, x0: np.ndarray,
                   rows: Mapping[int, np.ndarray]) -> None: ...
+
+    def mark_link(self, k: int, src: int, dst: int, state: str) -> None: ...
 
 
 class _Chunks:
@@ -139,8 +148,14 @@ class Recorder:
     nobody writes again.
     """
 
-    def __init__(self, sc: Scenario, T: int, sink: BlockSink | None = None) -> None:
+    def __init__(self, sc: Scenario, T: int, sink: BlockSink | None = None,
+                 faults: FaultRealization | None = None) -> None:
         self.sc, self.T, self.sink = sc, T, sink
+        self.faults = None if faults is None else faults.arrays()
+        """The run's fault realization in record form (cut to the steps recorded when written)."""
+        self.changes = link_changes(faults) if faults is not None and sink is not None else np.zeros((0, 4), int)
+        """(M, 4) [k, j, i, dropped] link state changes for the sink, by step; ``marked`` of them sent."""
+        self.marked = 0
         self.shapes = Shapes.of(sc)
         self.sigma = _Chunks((), np.int64)
         self.x0 = _Chunks((self.shapes.n0,), np.float64)
@@ -178,6 +193,7 @@ class Recorder:
             stop = min(upto + 1, (first // CHUNK + 1) * CHUNK)
             if self.sink is not None:
                 try:
+                    self._mark_links(stop)
                     self.sink.log_block(first, self.sigma.view(first, stop), self.x0.view(first, stop),
                                         {fid: c.view(first, stop) for fid, c in self.rows.items()})
                 except Exception as e:  # noqa: BLE001 -- the run goes on; the error is reported at the end
@@ -185,19 +201,32 @@ class Recorder:
                     self.sink = None
             self.fed = stop - 1
 
+    def _mark_links(self, stop: int) -> None:
+        """Link state changes of the steps before ``stop``, ahead of their block (the sink draws
+        a block's graph with the marks it holds)."""
+        ch = self.changes
+        end = self.marked + int(np.searchsorted(ch[self.marked:, 0], stop))
+        for k, j, i, dropped in ch[self.marked:end].tolist():
+            self.sink.mark_link(k, j, i, "dropped" if dropped else "ok")
+        self.marked = end
+
     def trajectory(self, K: int) -> Trajectory:
-        """The Trajectory of steps 0 .. K (K >= 0, all complete)."""
+        """The Trajectory of steps 0 .. K (K >= 0, all complete), with the fault record of steps < K."""
         return trajectory_from_rows(self.shapes, self.sc.leader.C, self.sigma.gather(K), self.x0.gather(K + 1),
                                     {fid: c.gather(K + 1) for fid, c in self.rows.items()},
-                                    tuple(g.name for g in self.sc.graphs))
+                                    tuple(g.name for g in self.sc.graphs), faults=self.faults)
 
     def write(self, out: Path, design: Design, extra: dict[str, Any], *, last_complete: int,
               seed: int | None) -> None:
         """The run directory of steps 0 .. last_complete, ``extra`` added to ``summary.json``;
         with no step complete, ``summary.json`` alone (``"complete": false``)."""
         if last_complete >= 0:
-            write_run_dir(out, self.sc, design, self.trajectory(last_complete), extra_summary=extra, seed=seed,
-                          planned_steps=self.T)
+            traj = self.trajectory(last_complete)
+            if traj.faults is not None:
+                from poscon.shared.theory.fault_checks import fault_summary  # scipy: the clock's side only
+
+                extra = {**extra, "faults": fault_summary(traj, self.sc, design.mu, design.P0)}
+            write_run_dir(out, self.sc, design, traj, extra_summary=extra, seed=seed, planned_steps=self.T)
             return
         out.mkdir(parents=True, exist_ok=True)
         atomic.write_text(out / "summary.json", json.dumps({"scenario": self.sc.name, "steps": 0,

@@ -22,8 +22,9 @@ plain ``matplotlib.figure.Figure`` objects on an Agg canvas, never registered wi
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import numpy as np
 
@@ -44,6 +45,10 @@ never covers more than one pixel)."""
 # Fixed margins instead of tight_layout (which draws every figure twice): room for the tick
 # labels, the axis labels and a one-line title at this size and font.
 _MARGINS = {"left": 0.11, "right": 0.975, "bottom": 0.12, "top": 0.92}
+_PNG_COMPRESSION = 1
+"""zlib level of the PNGs (Pillow's default 6 takes several times longer for files ~1.3x smaller)."""
+_LOG_Y = {"observer_error"}
+_TICKS = 10
 NAMES = ("observer_error", "observer_state", "tracking_error", "plant_state", "outputs", "min_state")
 
 
@@ -126,14 +131,50 @@ def _first(a: np.ndarray, n: int) -> np.ndarray:
     return a.reshape(n, -1)[:, 0]
 
 
-def _new_figure() -> tuple["Figure", "Axes"]:
+_SUPERSCRIPT = str.maketrans("0123456789-", "\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079\u207b")
+
+
+def _power_label(x: float) -> str:
+    """10\u207b\u2075 for 1e-5, 2\u00d710\u207b\u2075 for 2e-5: plain text (no mathtext parser to build)."""
+    e = math.floor(math.log10(x) + 1e-9)
+    coeff = round(x / 10.0 ** e, 6)
+    base = "10" + str(e).translate(_SUPERSCRIPT)
+    return base if coeff == 1 else f"{coeff:g}\u00d7{base}"
+
+
+def _log_y(ax: "Axes") -> None:
+    """Log y axis with plain-text tick labels. The default labels are mathtext, whose parser alone
+    costs more than drawing every figure; the labels and the choice of labelled ticks are the same."""
+    from matplotlib.ticker import LogFormatter
+
+    class PowerFormatter(LogFormatter):
+        def _num_to_string(self, x, vmin, vmax):
+            return _power_label(x)
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(PowerFormatter(10.0))
+    ax.yaxis.set_minor_formatter(PowerFormatter(10.0, labelOnlyBase=False))
+
+
+def blank_figure(name: str) -> tuple["Figure", "Axes"]:
+    """The empty figure ``name`` on an Agg canvas: axes, scale, and the tick objects made (what a
+    helper process prepares before the data exists: ``figure_job``)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    if name not in NAMES:
+        raise ValueError(f"unknown figure {name!r} (figures: {', '.join(NAMES)})")
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     FigureCanvasAgg(fig)
     fig.subplots_adjust(**_MARGINS)
-    return fig, fig.add_subplot()
+    ax = fig.add_subplot()
+    if name in _LOG_Y:
+        _log_y(ax)
+        ax.yaxis.get_minor_ticks(_TICKS)
+    # the default locators give at most ~10 ticks here; making them now, not while drawing
+    ax.xaxis.get_major_ticks(_TICKS)
+    ax.yaxis.get_major_ticks(_TICKS)
+    return fig, ax
 
 
 def _focus(traj: Trajectory, focus: int | None) -> int:
@@ -148,7 +189,6 @@ def _drawers(traj: Trajectory, title: str, fid: int) -> dict[str, Callable[["Axe
     fol = traj.followers
 
     def observer_error(ax: "Axes") -> None:
-        ax.set_yscale("log")
         for i in ids:
             err = derived.observer_error(traj.x0, fol[i].w)
             _line(ax, k, np.maximum(err, 1e-300), label=f"follower {i}")
@@ -186,30 +226,39 @@ def _drawers(traj: Trajectory, title: str, fid: int) -> dict[str, Callable[["Axe
             "plant_state": plant_state, "outputs": outputs, "min_state": min_state}
 
 
-def make_figures(traj: Trajectory, title: str = "", focus: int | None = None,
-                 names: tuple[str, ...] = NAMES) -> dict[str, "Figure"]:
+def make_figures(traj: Trajectory, title: str = "", focus: int | None = None, names: tuple[str, ...] = NAMES,
+                 blanks: Mapping[str, tuple["Figure", "Axes"]] | None = None) -> dict[str, "Figure"]:
     """The figures by name (in ``names`` order), as matplotlib Figures. ``focus``: the follower whose
-    w and x are plotted (default 2 as in the paper, else the first)."""
+    w and x are plotted (default 2 as in the paper, else the first). ``blanks``: figures from
+    :func:`blank_figure` to draw into (made here when absent)."""
     unknown = [n for n in names if n not in NAMES]
     if unknown:
         raise ValueError(f"unknown figure {unknown[0]!r} (figures: {', '.join(NAMES)})")
     draw = _drawers(traj, title, _focus(traj, focus))
     out = {}
     for name in names:
-        fig, ax = _new_figure()
+        fig, ax = blanks[name] if blanks is not None and name in blanks else blank_figure(name)
         draw[name](ax)
         ax.legend(fontsize=8)
         out[name] = fig
     return out
 
 
-def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None) -> list[Path]:
-    """Write the figures into ``out_dir`` (created) as ``<name>.png``; returns the paths."""
+def save_figure(fig: "Figure", path: Path) -> None:
+    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": _PNG_COMPRESSION})
+
+
+def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None,
+                  names: tuple[str, ...] = NAMES,
+                  blanks: Mapping[str, tuple["Figure", "Axes"]] | None = None) -> list[Path]:
+    """Write the figures ``names`` into ``out_dir`` (created) as ``<name>.png``; returns the paths.
+    (``figure_job.FigureJob`` draws the same files in helper processes.)"""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
-    for name, fig in make_figures(traj, title, focus).items():
+    for name in names:
+        fig = make_figures(traj, title, focus, names=(name,), blanks=blanks)[name]
         p = out / f"{name}.png"
-        fig.savefig(p, dpi=DPI)
+        save_figure(fig, p)
         paths.append(p)
     return paths

@@ -44,6 +44,7 @@ import numpy as np
 from poscon.shared.errors import ScenarioError
 from poscon.shared.model.faults import MAX_DELAY, Bernoulli, Crash, Delay, FaultPlan, Gilbert, LinkFault
 from poscon.shared.model.scenario import Graph, Scenario
+from poscon.shared.model.seeded import switching_signal
 
 FAULT_STREAM = 2
 """Second entry of every fault stream's key (0: initial states, 1: switching signal)."""
@@ -377,3 +378,12 @@ def realize(plan: FaultPlan, sc: Scenario, sigma: np.ndarray, seed: int | None =
         used = ~np.isin(_step_codes(delays, base), _step_codes(drops, base)) & ~_touches(delays, absent)
         delays = delays[used & (delays[:, 3] >= 1)]  # d cut to k: nothing is delayed at step 0
     return _assemble(sc, sigma, drops, delays, absent, source=plan.source)
+
+
+def realize_scenario(sc: Scenario, steps: int | None = None, seed: int | None = None) -> FaultRealization | None:
+    """The realization of the scenario's own ``[[fault]]`` tables for a run of ``steps`` (default
+    ``sc.steps``) with ``seed`` (default the scenario's), or None when it has none: what a run of
+    ``sc`` applies (``simulate(..., faults=realize_scenario(sc, T, seed))``)."""
+    if sc.faults is None:
+        return None
+    return realize(sc.faults, sc, switching_signal(sc, steps, seed), seed)

@@ -1,13 +1,15 @@
 """The summary of a run (``summary.json``): positivity, convergence and the Lyapunov function.
 
 Tolerances are named here (documented in README "Run records") and echoed in the summary; the
-derived quantities (e, ||x0 - w||, min x) come from ``record.derived``.
+derived quantities (e, ||x0 - w||, min x) come from ``record.derived``. A run under a fault plan
+has a ``"faults"`` object too (``theory.fault_checks.fault_summary``, added by the caller: the
+record does not import the theory); ``format_summary`` shows it in two lines.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -111,4 +113,28 @@ def format_summary(summary: dict[str, Any]) -> str:
                  + f" (tolerance {num(tol.get('convergence_abs'))}, T = {summary['steps']})")
     lines.append("lyapunov:    V(k) = sum |x0 - w_i|^2_P0 " + ("non-increasing" if summary["lyapunov_monotone"]
                                                           else "INCREASED at some step"))
+    if summary.get("faults"):
+        lines += _format_faults(summary["faults"], num)
     return "\n".join(lines)
+
+
+def _format_faults(f: dict[str, Any], num: Callable[[Any], str]) -> list[str]:
+    """The two lines of a ``"faults"`` object (``theory.fault_checks.fault_summary``)."""
+    pos, b = f["positivity"], f["error_bound"]
+    head = (f"faults:      {f['drops']} drops ({100 * f['drop_share']:.1f} % of link-steps), {f['delays']} delays, "
+            f"{f['absent_steps']} absent steps; w >= 0 under any drops: "
+            + (f"certified (mu {num(pos['mu'])} <= {num(pos['bound'])})" if pos["certified"] else
+               f"NOT certified (mu {num(pos['mu'])} > {num(pos['bound'])}: follower {pos['follower']}, "
+               f"graph {pos['graph']})"))
+    if not b["certified"]:
+        return [head, f"error bound: not certified ({', '.join(b['reasons'])}); |w~(T)|_P0 = {num(b['measured'])}"]
+
+    def small(v: float | None, log10: float | None) -> str:
+        """Below the float range v is 0.0: its log10 says how small."""
+        return num(v) if v or log10 is None else f"1e{log10:.0f}"
+
+    phi, bound = small(b["phi_norm"], b["log10_phi_norm"]), small(b["bound"], b.get("log10_bound"))
+    ps = b["per_step_bound"]
+    per_step = "" if b["log10_per_step"] is None else f"; per-step product {'inf' if ps is None else num(ps)}"
+    return [head, f"error bound: |w~(T)|_P0 = {num(b['measured'])} {'<=' if b['within_bound'] else 'EXCEEDS'} "
+                  f"{bound} (||Phi(T)||_2 = {phi}{per_step})"]

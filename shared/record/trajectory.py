@@ -11,8 +11,8 @@
 Scalar signals (q = 1 outputs, m = 1 inputs) are 1-D; with q > 1 or m > 1 they gain a last axis.
 ``eta_i`` is present under output feedback only. While follower i is absent (a crash, steps
 [start, stop)) its rows repeat its state at ``start`` (x, eta, w, and y = C x) and u_i is NaN: it
-applied no input. Size: 8 bytes x (T+1) x (n0 + q + sum_i (2 n_i +
-n0 + 2q + m) + 2) -- the paper example at T = 10^4 is 4.65 MB; large runs use ``simulator.run_stats``.
+applied no input. Size: 8 bytes x (T+1) x (n0 + q + sum_i (2 n_i + n0 + 2q + m) + 2) -- the paper
+example at T = 10^4 is 4.65 MB; large runs use ``simulator.run_stats``.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ class Trajectory:
             if f.eta is not None:
                 out[f"eta_{fid}"] = f.eta
         if self.faults is not None:
-            out.update({k: self.faults[k] for k in RECORD_KEYS})
+            out.update(complete_record(self.faults))
         return out
 
 

@@ -35,9 +35,10 @@ from poscon.shared.sim import laws
 
 Progress = Callable[[int, int], None]
 
-TABLE_CACHE = 512
-"""Neighbour tables of effective graphs kept (by graph and dropped links): a drop window or a crash
-repeats its pattern step after step; random losses rarely do, so the cache is bounded."""
+TABLE_CACHE_INTS = 4_000_000
+"""Neighbour tables of effective graphs are kept (by graph and dropped links) up to this many
+integers in all (~32 MB): a drop window or a crash repeats its pattern step after step; random
+losses rarely do, so the least recently used go first."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,21 +135,31 @@ def kept_table(recv: np.ndarray, send: np.ndarray, kept: np.ndarray, N: int) -> 
     recv (L,): each link's receiver on the follower axis; send (L,): its sender's row in [x0; w];
     links in the order receiver, then sender id ascending (the leader first): ``neighbours`` order.
     Followers are visited by non-increasing count, ties in axis order (a stable sort, as
-    ``neighbour_table``); slot s lists the s-th kept neighbour of each follower that has one."""
+    ``neighbour_table``); slot s lists the s-th kept neighbour of each follower that has one. Those
+    are the first c_s followers of that order, so the follower of rank r sits at entry r of slot s:
+    no sort of the links is needed."""
     sel = np.flatnonzero(kept)
     r = recv[sel]
     count = np.bincount(r, minlength=N)
-    first = np.concatenate([[0], np.cumsum(count)[:-1]])
-    slot = np.arange(len(sel)) - first[r]
-    perm = np.argsort(-count, kind="stable")
+    slot = np.arange(len(sel)) - (np.cumsum(count) - count)[r]
+    D = int(count.max()) if N else 0
+    # numpy sorts 16-bit keys stably by radix sort: O(N), not O(N log N)
+    perm = np.argsort((D - count).astype(np.uint16) if D < 2**16 else -count, kind="stable")
     rank = np.empty(N, dtype=np.int64)
     rank[perm] = np.arange(N)
-    order = np.lexsort((rank[r], slot))
-    D = int(count.max()) if N else 0
+    per_slot = np.bincount(slot, minlength=D)
+    at = (np.cumsum(per_slot) - per_slot)[slot] + rank[r]
+    flat = np.empty(len(sel), dtype=np.int64)
+    flat[at] = send[sel]
     flat_of_link = np.full(len(kept), -1, dtype=np.int64)
-    flat_of_link[sel[order]] = np.arange(len(order))
-    bounds = tuple(int(b) for b in np.cumsum(np.bincount(slot, minlength=D))[:-1])
-    return _KeptTable(NeighbourTable(perm=perm, inverse=rank, flat=send[sel[order]], bounds=bounds), flat_of_link)
+    flat_of_link[sel] = at
+    bounds = tuple(int(b) for b in np.cumsum(per_slot)[:-1])
+    return _KeptTable(NeighbourTable(perm=perm, inverse=rank, flat=flat, bounds=bounds), flat_of_link)
+
+
+def _size(key: tuple[int, bytes], t: _KeptTable) -> int:
+    """Integers held by one cache entry."""
+    return len(key[1]) // 8 + len(t.flat_of_link) + len(t.table.flat) + 2 * len(t.table.perm)
 
 
 class _Faulty:
@@ -182,6 +193,7 @@ class _Faulty:
         self.ring = np.empty((MAX_DELAY + 1, sc.N + 1, sc.leader.n)) if real.has_delays else None
         """[x0; w] of the last MAX_DELAY + 1 steps, step k at k % (MAX_DELAY + 1)."""
         self.cache: OrderedDict[tuple[int, bytes], _KeptTable] = OrderedDict()
+        self.cached_ints = 0
         self.tables = st.tables
 
     def _table(self, p: int, k: int) -> _KeptTable:
@@ -199,8 +211,9 @@ class _Faulty:
         back[self.order[p]] = t.flat_of_link
         t = _KeptTable(t.table, back)
         self.cache[key] = t
-        if len(self.cache) > TABLE_CACHE:
-            self.cache.popitem(last=False)
+        self.cached_ints += _size(key, t)
+        while self.cached_ints > TABLE_CACHE_INTS and len(self.cache) > 1:
+            self.cached_ints -= _size(*self.cache.popitem(last=False))
         return t
 
     def slots(self, p: int, k: int, everyone: np.ndarray) -> tuple[NeighbourTable, list[np.ndarray]]:
@@ -316,6 +329,9 @@ class RunStats:
     final_abs_error: np.ndarray
     final_observer_error: np.ndarray
     steps: int
+    final_w_tilde: np.ndarray | None = None
+    """(N, n0) x0(T) - w_i(T), rows in ``ids`` order: ||w~(T)||_P0 for any P0 (the certified bound of
+    a faulty run is on it)."""
 
 
 def run_stats(sc: Scenario, design: Design, steps: int | None = None, seed: int | None = None,
@@ -347,4 +363,5 @@ def run_stats(sc: Scenario, design: Design, steps: int | None = None, seed: int 
         err[g.rows] = np.abs(derived.tracking_error(st.y[gi], y0)).max(axis=1)
     return RunStats(ids=st.order, min_state=min_state, first_negative_step=first_neg,
                     min_observer_entry=derived.min_entry(min_w), final_abs_error=err,
-                    final_observer_error=derived.observer_error(st.x0, st.w), steps=T)
+                    final_observer_error=derived.observer_error(st.x0, st.w), steps=T,
+                    final_w_tilde=st.x0 - st.w)

@@ -17,9 +17,9 @@ and in the norm ||v||_P0 = ||(I (x) S) v||, S = P0^{1/2}:
 
 the last step under Assumption 1 (||S A0 S^-1||_2 <= 1), with w~(0) = 1 (x) x0(0) (w(0) = 0). The
 first bound is the sharpest valid for every x0(0), and holds for any diagonal P0 > 0.
-||Phi(T)||_2 is computed from the product itself: dense for N <= DENSE_MAX_N, else by Lanczos (a
-Krylov-accelerated power iteration, scipy eigsh) on Phi^T Phi, applying the T sparse factors and
-their transposes per iteration. Factors are rescaled along the way and norms kept as logarithms,
+||Phi(T)||_2 is computed from the product itself: dense for N <= DENSE_MAX_N (for N <= BATCH_MAX_N
+whole blocks of factors at once), else by Lanczos (a Krylov-accelerated power iteration, scipy
+eigsh) on Phi^T Phi, applying the T sparse factors and their transposes per iteration. Factors are rescaled along the way and norms kept as logarithms,
 so long runs neither underflow nor overflow. The product of the per-step norms is reported beside
 it, to show how much it overstates.
 
@@ -60,6 +60,14 @@ SVD or eigsh accurate to ~1e-12, and the T factors are applied with rounding ~T 
 ROUNDING_ULPS = 8.0
 """A simulated w~ = x0 - w carries rounding of a few ulps of ||x0|| per step; a measured error
 within ROUNDING_ULPS * eps * (T + 1) * ||w~(0)||_P0 above the bound is rounding, not a violation."""
+
+BATCH_MAX_N = 16
+"""Up to this many followers the dense product is formed in batches: every factor of a block of
+steps built at once from the kept masks, multiplied pairwise (a balanced tree of batched products,
+rescaled per level), with no Python work per step; beyond, one sparse step at a time is cheaper."""
+
+BATCH_FLOATS = 4_000_000
+"""Entries of the factors of one block (~32 MB): a block holds BATCH_FLOATS / N^2 steps."""
 
 FACTOR_CACHE_ENTRIES = 5_000_000
 """The factors are kept between sweeps when T x max_p |links of G_p| is at most this (~60 MB);
@@ -172,6 +180,8 @@ class _Factors:
             self.lead_rows.append(pos[L[:nl, 1]])
             self.recv.append(pos[L[nl:, 1]])
             self.indptr.append(np.concatenate([[0], np.cumsum(np.bincount(pos[L[nl:, 0]], minlength=sc.N))]))
+        self.pos = pos
+        self._incidence: dict[int, np.ndarray] = {}
         widest = max((len(L) for L in real.links), default=0)
         self._cache: dict[int, tuple[sp.csc_matrix, np.ndarray]] | None = (
             {} if real.T * widest <= FACTOR_CACHE_ENTRIES else None)
@@ -189,6 +199,18 @@ class _Factors:
         if self._cache is not None:
             self._cache[k] = (A, deg)
         return A, deg
+
+    def incidence(self, p: int) -> np.ndarray:
+        """(L_p, N * N): row l is H of link l of graph p alone, flattened (dense, for small N)."""
+        if p not in self._incidence:
+            L, N = self.real.links[p], self.N
+            E = np.zeros((len(L), N * N))
+            i, j = self.pos[L[:, 1]], L[:, 0]
+            E[np.arange(len(L)), i * N + i] = 1.0
+            arc = np.flatnonzero(j != 0)
+            E[arc, i[arc] * N + self.pos[j[arc]]] = -1.0
+            self._incidence[p] = E
+        return self._incidence[p]
 
     def apply(self, k: int, X: np.ndarray, transpose: bool = False) -> np.ndarray:
         """M_k X (or M_k^T X): X - mu (diag(deg) X - A X)."""
@@ -255,6 +277,67 @@ def _log_norm_lanczos(f: _Factors, steps: range) -> float:
     return (0.5 * math.log(lam) if lam > 0 else -math.inf) + float(np.sum(logs))
 
 
+def _block_factors(f: _Factors, start: int, stop: int) -> np.ndarray:
+    """(stop - start, N, N) the dense factors M_k = I - mu H(k), k in [start, stop), at once:
+    H(k) = sum of the kept links' incidence matrices (+1 at (i, i), -1 at (i, j) for j -> i)."""
+    real, N = f.real, f.N
+    sig = real.sigma[start:stop]
+    out = np.empty((stop - start, N, N))
+    lo, hi = real.drop_offsets[start], real.drop_offsets[stop]
+    dk, dpos = real.drops[lo:hi, 0] - start, real.drop_pos[lo:hi]
+    for p, L in enumerate(real.links):
+        local = np.flatnonzero(sig == p)
+        if not len(local):
+            continue
+        row = np.full(stop - start, -1, dtype=np.int64)
+        row[local] = np.arange(len(local))
+        kept = np.ones((len(local), len(L)))
+        on_p = sig[dk] == p
+        kept[row[dk[on_p]], dpos[on_p]] = 0.0
+        for i, a, b in real.absent.tolist():  # an absent follower: every link of it dropped
+            rows = row[max(a - start, 0):max(min(b, stop) - start, 0)]
+            rows = rows[rows >= 0]
+            if len(rows):
+                kept[np.ix_(rows, np.flatnonzero((L[:, 0] == i) | (L[:, 1] == i)))] = 0.0
+        out[local] = (np.eye(N).ravel() - f.mu * (kept @ f.incidence(p))).reshape(-1, N, N)
+    return out
+
+
+def _tree_product(M: np.ndarray) -> tuple[np.ndarray, float]:
+    """(P, ln c) with M[n-1] ... M[1] M[0] = c P, by pairwise batched products, each level rescaled
+    (a zero product stays zero, c = 1)."""
+    logs = np.zeros(len(M))
+    while len(M) > 1:
+        odd = len(M) % 2
+        pairs = np.matmul(M[1:len(M) - odd:2], M[0:len(M) - odd:2])  # later @ earlier
+        plog = logs[1:len(M) - odd:2] + logs[0:len(M) - odd:2]
+        m = np.abs(pairs).max(axis=(1, 2))
+        m = np.where(m > 0, m, 1.0)
+        pairs /= m[:, None, None]
+        M = np.concatenate([pairs, M[len(M) - 1:]]) if odd else pairs
+        logs = np.concatenate([plog + np.log(m), logs[-1:]]) if odd else plog + np.log(m)
+    return M[0], float(logs[0])
+
+
+def _log_norms_batched(f: _Factors, per_step: bool) -> tuple[float, float | None]:
+    """(ln ||Phi(T)||_2, sum_k ln ||M_k||_2 or None), block by block (``BATCH_MAX_N``)."""
+    T, N = f.real.T, f.N
+    block = max(1, int(BATCH_FLOATS // (N * N)))
+    P, log, log_ps = np.eye(N), 0.0, 0.0
+    for start in range(0, T, block):
+        M = _block_factors(f, start, min(start + block, T))
+        if per_step:
+            with np.errstate(divide="ignore"):  # a zero factor: ln 0 = -inf, as the product is 0
+                log_ps += float(np.sum(np.log(np.linalg.norm(M, 2, axis=(1, 2)))))
+        B, c = _tree_product(M)
+        P = B @ P
+        m = float(np.abs(P).max())
+        if m > 0.0:  # a zero product stays zero: its log is -inf below
+            P, log = P / m, log + c + math.log(m)
+    norm = float(np.linalg.norm(P, 2))
+    return (math.log(norm) + log if norm > 0 else -math.inf), (log_ps if per_step else None)
+
+
 def _log_norm(f: _Factors, steps: range, method: Literal["dense", "lanczos"]) -> float:
     return _log_norm_dense(f, steps) if method == "dense" else _log_norm_lanczos(f, steps)
 
@@ -282,11 +365,12 @@ def certify(real: FaultRealization, sc: Scenario, mu: float, P0: np.ndarray, x0:
     if sc.N < 3:  # eigsh needs a Krylov space of dimension >= 3; a 1x1 or 2x2 product is dense anyway
         use = "dense"
     f = _Factors(real, sc, mu)
-    log_phi = _log_norm(f, range(real.T), use)
+    if use == "dense" and sc.N <= BATCH_MAX_N:
+        log_phi, log_ps = _log_norms_batched(f, per_step)
+    else:
+        log_phi = _log_norm(f, range(real.T), use)
+        log_ps = sum(_log_norm(f, range(k, k + 1), use) for k in range(real.T)) if per_step else None
     phi = _exp(log_phi) if log_phi > -math.inf else 0.0
-    log_ps = None
-    if per_step:
-        log_ps = sum(_log_norm(f, range(k, k + 1), use) for k in range(real.T))
     return ErrorBound(
         steps=real.T, method=use, log10_phi_norm=log_phi / math.log(10), phi_norm=phi,
         leader_factor=leader_factor, initial_error=initial, bound=phi * leader_factor * initial,
@@ -316,4 +400,4 @@ def observer_error_norm(w_tilde: np.ndarray, P0: np.ndarray) -> float:
 def within_bound(measured: float, b: ErrorBound) -> bool:
     """measured <= the bound, up to BOUND_RTOL and the rounding of a simulated error (ROUNDING_ULPS)."""
     slack = ROUNDING_ULPS * np.finfo(float).eps * (b.steps + 1) * b.initial_error
-    return measured <= b.bound * (1.0 + BOUND_RTOL) + slack
+    return bool(measured <= b.bound * (1.0 + BOUND_RTOL) + slack)

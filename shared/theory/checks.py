@@ -343,6 +343,10 @@ def run_checks(sc: Scenario, design: Design | None = None, design_source: str = 
     return CheckReport(scenario=sc.name, checks=tuple(out), mu=mr, gains_from=gains_from)
 
 
+HINT_IDS = 10
+"""Followers named by ``gains_hint``; more are elided."""
+
+
 def gains_hint(sc: Scenario, design: Design) -> str | None:
     """One line saying why a run with these gains may look failed, or None when every follower's
     gains have the properties the theorems assume (``design.verify_gains``: numpy only, no solver).
@@ -360,11 +364,12 @@ def gains_hint(sc: Scenario, design: Design) -> str | None:
     what = {frozenset({"given"}): "published " if builtin else "given ",
             frozenset({"best-effort"}): "best-effort "}.get(frozenset(sources), "")
     first = next(iter(bad))
-    ids = ", ".join(map(str, list(bad)[:10])) + (", ..." if len(bad) > 10 else "")
+    ids = ", ".join(map(str, list(bad)[:HINT_IDS])) + (", ..." if len(bad) > HINT_IDS else "")
     repaired = f"{sc.name}-repaired"
+    target = sc.name if builtin else ("SCENARIO" if sc.source.startswith("<") else sc.source)  # "<memory>": no file
     line = (f"why: the {what}gains of follower{'s' if len(bad) > 1 else ''} {ids} violate the paper's hypotheses "
             f"(follower {first}: {bad[first][0]}), so its theorems do not cover this run; "
-            f"`poscon check {sc.name if builtin else sc.source}` lists every failing check")
+            f"`poscon check {target}` lists every failing check")
     if builtin and repaired in builtin_names():
         line += f", and `{repaired}` is the same setting with gains that satisfy them"
     return line

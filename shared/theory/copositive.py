@@ -18,15 +18,18 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from poscon.shared.errors import SolverError
+from poscon.shared.theory.lp import linprog
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.graphs import h_sparse
 from poscon.shared.theory.tolerances import COPOSITIVE_TOL, LP_FEAS_TOL, spectral_radius
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 _HIGHS = {"primal_feasibility_tolerance": LP_FEAS_TOL, "dual_feasibility_tolerance": LP_FEAS_TOL}
 
@@ -46,6 +49,8 @@ class CopositiveResult:
 
 def common_linear_copositive(mats: list) -> CopositiveResult:
     """Solve (CCLF) for square nonnegative matrices (dense or scipy.sparse), else the certificate."""
+    import scipy.sparse as sp
+
     Ms = [sp.csr_matrix(M) for M in mats]
     n = Ms[0].shape[0]
     P = len(Ms)
@@ -93,8 +98,10 @@ def column_selection_test(mats: list[np.ndarray]) -> tuple[bool, float, tuple[in
     return worst < 1.0, worst, arg
 
 
-def observer_modes(sc: Scenario, mu: float) -> list[sp.csr_matrix]:
+def observer_modes(sc: Scenario, mu: float) -> "list[sp.csr_matrix]":
     """M_p = (I_N - mu H_p) (x) A0 for every graph, sparse (N n0, N n0)."""
+    import scipy.sparse as sp
+
     N = sc.N
     A0 = sp.csr_matrix(np.asarray(sc.leader.A, float))
     return [sp.kron(sp.identity(N) - mu * h_sparse(g, sc.ids), A0, format="csr") for g in sc.graphs]

@@ -18,6 +18,7 @@ residual) before it is returned; a solver answer that fails is a SolverError, no
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -33,6 +34,9 @@ from poscon.shared.theory.stepsize import MuBounds, mu_bounds, scenario_mu
 from poscon.shared.theory.tolerances import DESIGN_RHO_SLACK, REGULATOR_TOL, SCHUR_MARGIN, is_nonneg, scaled, spectral_radius
 
 METHODS = ("lp", "paper-lmi")
+
+Progress = Callable[[int, int], None]
+"""``progress(done, total)``, e.g. ``coordinator.commands.progress.ProgressBar``."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,24 +228,29 @@ def _follower_gains(sc: Scenario, f: Follower, method: str, keep_given: bool, st
 
 
 def resolve_design(sc: Scenario, method: str = "lp", keep_given: bool = True, strict: bool = False,
-                   cache: ModelCache | None = None) -> Design:
+                   cache: ModelCache | None = None, progress: Progress | None = None) -> Design:
     """The design a run uses: given K1/K3 where the scenario has them, the rest designed.
 
     K2 = U - K1 X from the regulator solution. mu = the scenario's, or the automatic one. With
     ``strict`` False a follower that cannot be designed gets its best-effort gain (the bisection's
     best nonnegative closed loop, not Schur) with source "best-effort", so that checks can audit it
     and a simulation can show what happens; with ``strict`` True it raises DesignError.
+    ``progress(done, N)`` is called after each follower (done = 1..N, the last call N, N; none
+    for a scenario without followers).
     """
     if method not in METHODS:
         raise ValueError(f"unknown design method {method!r} (methods: {', '.join(METHODS)})")
     cache = cache or ModelCache(sc)
     gains: dict[int, FollowerGains] = {}
     errors: list[DesignError] = []
-    for f in sc.followers:
+    total = len(sc.followers)
+    for done, f in enumerate(sc.followers, 1):
         try:
             gains[f.id] = _follower_gains(sc, f, method, keep_given, strict, cache)
         except DesignError as e:
             errors.append(e)
+        if progress is not None:
+            progress(done, total)
     if errors:
         first = errors[0]
         own = first.detail
@@ -256,6 +265,7 @@ def resolve_design(sc: Scenario, method: str = "lp", keep_given: bool = True, st
 
 
 def design_scenario(sc: Scenario, method: str = "lp", keep_given: bool = False,
-                    cache: ModelCache | None = None) -> Design:
-    """Design every follower (``keep_given``: keep the scenario's K1/K3); DesignError if impossible."""
-    return resolve_design(sc, method=method, keep_given=keep_given, strict=True, cache=cache)
+                    cache: ModelCache | None = None, progress: Progress | None = None) -> Design:
+    """Design every follower (``keep_given``: keep the scenario's K1/K3); DesignError if impossible.
+    ``progress``: as for :func:`resolve_design`."""
+    return resolve_design(sc, method=method, keep_given=keep_given, strict=True, cache=cache, progress=progress)

@@ -35,10 +35,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 
 from poscon.shared.theory import cvx
 from poscon.shared.errors import SolverError
+from poscon.shared.theory.lp import linprog
 from poscon.shared.theory.tolerances import LMI_MARGIN, LMI_MAX_ITER, LMI_QMAX, LP_FEAS_TOL, is_nonneg, spectral_radius
 
 

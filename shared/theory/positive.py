@@ -16,7 +16,7 @@ Sign constraints: ``sign=-1`` adds Z <= 0 (K1 <= 0, or K3 >= 0 on the dual pair)
 needs. With A >= 0, B >= 0 and one input this loses nothing: min(K, 0) keeps every column of
 A + BK either unchanged or equal to A's (>= 0), and lowers the matrix, hence its Perron root.
 
-scipy is imported here (module level): agents never import this module.
+The LPs go through :mod:`lp` (scipy's HiGHS); agents never import this module.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 
 from poscon.shared.errors import SolverError
+from poscon.shared.theory.lp import linprog
 from poscon.shared.theory.tolerances import BISECT_TOL, LP_FEAS_TOL, SCHUR_MARGIN, is_nonneg, spectral_radius
 
 _HIGHS = {"primal_feasibility_tolerance": LP_FEAS_TOL, "dual_feasibility_tolerance": LP_FEAS_TOL}

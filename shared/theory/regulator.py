@@ -13,9 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linprog
 
 from poscon.shared.errors import SolverError
+from poscon.shared.theory.lp import linprog
 from poscon.shared.theory.tolerances import LP_FEAS_TOL, NONNEG_TOL, RANK_TOL, REGULATOR_TOL, scaled
 
 

@@ -12,7 +12,8 @@ The distributed observer's error system is w~(k+1) = ((I_N - mu H_sigma(k)) (x) 
   lambda_bar; it decreases up to 2 / (lambda_lo + lambda_hi) and increases after, so the answer is
   min(2 / (lambda_lo + lambda_hi), nonnegativity_bound).
 
-H_p is built sparse (``graphs.h_sparse``), and for N >= EIGSH_MIN_N its extreme eigenvalues come from scipy.sparse eigsh
+Below EIGSH_MIN_N followers H_p is dense (``graphs.h_matrix``, numpy eigvalsh: no scipy import); from
+there on it is sparse (``graphs.h_sparse``) and its extreme eigenvalues come from scipy.sparse eigsh
 (which="SA" for lambda_min, shift-invert as the fallback), so a large N needs no dense N x N eigendecomposition.
 """
 
@@ -21,9 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
-from poscon.shared.model.graphs import h_sparse
+from poscon.shared.model.graphs import h_matrix, h_sparse
 from poscon.shared.model.scenario import Graph, Scenario
 from poscon.shared.theory.tolerances import EIG_REL_TOL, EIGSH_MIN_N
 
@@ -40,28 +40,32 @@ class GraphSpectrum:
 
 
 def graph_spectrum(g: Graph, ids: tuple[int, ...]) -> GraphSpectrum:
+    if len(ids) < EIGSH_MIN_N:
+        # dense H_p (equal to the sparse one entry by entry): no scipy import for small scenarios
+        H = h_matrix(g, ids)
+        sym = bool(np.array_equal(H, H.T))
+        ev = np.linalg.eigvalsh(H if sym else (H + H.T) * 0.5)
+        return GraphSpectrum(name=g.name, lambda_min=float(ev[0]), lambda_max=float(ev[-1]),
+                             max_diag=float(H.diagonal().max()), symmetric=sym)
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
+
     H = h_sparse(g, ids)
     sym = (H - H.T).count_nonzero() == 0
     Hs = H if sym else (H + H.T) * 0.5
     N = H.shape[0]
-    if N < EIGSH_MIN_N:
-        ev = np.linalg.eigvalsh(Hs.toarray())
-        lo, hi = float(ev[0]), float(ev[-1])
-    else:
-        from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh, splu
-
-        hi = float(eigsh(Hs, k=1, which="LA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
-        try:
-            lo = float(eigsh(Hs, k=1, which="SA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
-        except ArpackNoConvergence:
-            # shift-invert just below 0: H_p is positive semidefinite (bidirected), so the eigenvalue
-            # nearest the shift is lambda_min; H - sigma I is positive definite, and a symmetric
-            # ordering keeps the LU fill small
-            sigma = -1e-3 * max(hi, 1.0)
-            lu = splu((Hs - sigma * sp.identity(N)).tocsc(), permc_spec="MMD_AT_PLUS_A")
-            op = LinearOperator(Hs.shape, matvec=lu.solve, dtype=float)
-            lo = float(eigsh(Hs, k=1, sigma=sigma, which="LM", OPinv=op, tol=EIG_REL_TOL,
-                             return_eigenvectors=False)[0])
+    hi = float(eigsh(Hs, k=1, which="LA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
+    try:
+        lo = float(eigsh(Hs, k=1, which="SA", tol=EIG_REL_TOL, return_eigenvectors=False)[0])
+    except ArpackNoConvergence:
+        # shift-invert just below 0: H_p is positive semidefinite (bidirected), so the eigenvalue
+        # nearest the shift is lambda_min; H - sigma I is positive definite, and a symmetric
+        # ordering keeps the LU fill small
+        sigma = -1e-3 * max(hi, 1.0)
+        lu = splu((Hs - sigma * sp.identity(N)).tocsc(), permc_spec="MMD_AT_PLUS_A")
+        op = LinearOperator(Hs.shape, matvec=lu.solve, dtype=float)
+        lo = float(eigsh(Hs, k=1, sigma=sigma, which="LM", OPinv=op, tol=EIG_REL_TOL,
+                         return_eigenvectors=False)[0])
     return GraphSpectrum(name=g.name, lambda_min=lo, lambda_max=hi, max_diag=float(H.diagonal().max()),
                          symmetric=bool(sym))
 

@@ -1,23 +1,24 @@
 """Every Zenoh key expression poscon uses, built by typed functions. Nothing else writes keys.
 
-Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v1`` = protocol
-version)::
+Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v2`` = protocol
+version, ``messages.VERSION``)::
 
-    poscon/v1/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
+    poscon/v2/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
                                  step k with sigma(k) = P (w_I(k) only)
-    poscon/v1/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
-    poscon/v1/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
-    poscon/v1/R/ctl/grant        clock -> all: Grant (steps allowed, sigma of each step)
-    poscon/v1/R/ctl/end          clock -> all: End (run done or aborted)
-    poscon/v1/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
-    poscon/v1/R/report/I         agent -> clock: Report (drop counts, at the end)
-    poscon/v1/R/alive/clock      liveliness token of the clock
-    poscon/v1/R/alive/agent/I    liveliness token of agent I (one per agent per run)
+    poscon/v2/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
+    poscon/v2/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
+    poscon/v2/R/ctl/grant        clock -> all: Grant (steps allowed, sigma and planned link
+                                 faults of each step)
+    poscon/v2/R/ctl/end          clock -> all: End (run done or aborted)
+    poscon/v2/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
+    poscon/v2/R/report/I         agent -> clock: Report (drop counts, at the end)
+    poscon/v2/R/alive/clock      liveliness token of the clock
+    poscon/v2/R/alive/agent/I    liveliness token of agent I (one per agent per run)
 
 The run id is in every key, so two runs on one network never deliver to each other. Wildcards
 (``*``, ``**``) appear only in the ``*_sub`` functions, i.e. only in subscriptions. Room for later
-issues: faults (``ctl/...`` can carry more record types; a dropped link is a missing (I, P)
-subscription), security (an ACL grants agent I write on ``obs/I/*``, ``record/I``, ``ready/I``,
+issues: faults (planned link faults travel in the Grant; ``ctl/...`` can carry more record
+types), security (an ACL grants agent I write on ``obs/I/*``, ``record/I``, ``ready/I``,
 ``report/I`` and nothing else), scale (keys are per agent and per graph: no fan-out to strangers).
 """
 
@@ -26,8 +27,10 @@ from __future__ import annotations
 import re
 
 from poscon.shared.errors import ProtocolError
+from poscon.shared.wire.messages import VERSION
 
-ROOT = "poscon/v1"
+ROOT = f"poscon/v{VERSION}"
+"""The first chunks of every key: a peer of another protocol version shares no key with this one."""
 LEADER_ID = 0
 RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 """A run id: one key chunk (no '/', no wildcard), short enough for every key and payload."""
@@ -49,7 +52,9 @@ def observer(run_id: str, agent: int, graph: int) -> str:
     """Where follower ``agent`` publishes w(k) for the steps k with sigma(k) = ``graph``.
 
     A follower subscribes only to (j, P) with j a neighbour in graph P, so Zenoh delivers it
-    the states of the current neighbours and nothing else (it still checks every message).
+    the states of the current neighbours and nothing else (it still checks every message); in a
+    run whose plan delays links, to (j, P) for every graph P of each possible neighbour j, since
+    a delayed link reads a state of an earlier step, published under that step's graph.
     """
     return f"{_run(run_id)}/obs/{_agent(agent)}/{_agent(graph)}"
 
@@ -119,7 +124,7 @@ def parse_alive(run_id: str, key: str) -> int | None:
 
 
 def parse_agent_key(run_id: str, kind: str, key: str) -> int:
-    """The agent id of ``poscon/v1/R/<kind>/I``."""
+    """The agent id of ``poscon/v2/R/<kind>/I``."""
     base = f"{_run(run_id)}/"
     if not key.startswith(base):
         raise ProtocolError("foreign_run", f"key {key!r} is not of run {run_id}")

@@ -8,7 +8,8 @@ float64 arrays of exact, scenario-determined lengths (the codec checks them agai
     follower -> nbrs ObserverState                  obs/I/P      one per step (w_i(k) only)
     follower -> clock RecordBlock                   record/I     every few steps, and when idle
     leader -> all    LeaderBlock                    leader       one per grant
-    clock  -> agents Grant                          ctl/grant    every W/2 completed steps
+    clock  -> agents Grant                          ctl/grant    every W/2 completed steps (with
+                                                                 the planned faults of its steps)
     clock  -> agents End                            ctl/end      once
     agent  -> clock  Ready                          ready/I      once, at start-up
     agent  -> clock  Report                         report/I     once, after End
@@ -23,11 +24,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VERSION = 1
-"""Protocol version: the first element of every payload."""
+VERSION = 2
+"""Protocol version: the first element of every payload (and the ``v2`` of every key, ``keys.ROOT``).
+2: the Grant carries the planned link faults of its steps (``drops``, ``delays``)."""
 
 MAX_WINDOW = 256
 """Upper bound on any grant window and leader block length (steps)."""
+MAX_GRANT_FAULTS = 32768
+"""Most fault rows (drops plus delays) one Grant carries, 512 kB at most: the clock grants fewer
+steps at once rather than send more, so a grant stays below the codec's payload limit."""
 MAX_STEPS = 10**9
 """Upper bound on any step number on the wire."""
 STARTUP_TIMEOUT = 60.0
@@ -120,7 +125,9 @@ class Grant:
 
     ``sigma[j]`` is sigma(first + j), the graph index used from step first+j to first+j+1; the
     clock repeats every step not yet complete, so a late or restarted agent catches up from any
-    one grant. ``first + len(sigma) - 1 <= upto``; steps below ``first`` are complete.
+    one grant. ``first + len(sigma) - 1 <= upto``; steps below ``first`` are complete. The planned
+    link faults of those steps come with them (``drops``, ``delays``), decided by the clock from
+    the run's fault plan, so every follower applies the realization the simulator applies.
     """
 
     run_id: str
@@ -129,6 +136,12 @@ class Grant:
     sigma: tuple[int, ...]
     window: int
     """W: the clock never grants more than W steps beyond the last complete one (1 = lock-step)."""
+    drops: tuple[tuple[int, int, int], ...] = ()
+    """Rows (k, j, i), sorted: the fault plan drops link j -> i (a link of graph sigma(k); j = 0 the
+    leader) at step k, for the steps of ``sigma``: i neither waits for nor uses w_j(k) (x0(k))."""
+    delays: tuple[tuple[int, int, int, int], ...] = ()
+    """Rows (k, j, i, d), sorted by (k, j, i): at step k, i uses w_j(k - d) (x0(k - d) for j = 0)
+    instead of w_j(k); 1 <= d <= min(k, MAX_DELAY). No link is both dropped and delayed."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,6 +186,7 @@ DROP_REASONS = (
     "wrong_step",     # a step already passed, or beyond what any grant can allow
     "duplicate",      # a second message for a (sender, step) already held
     "not_neighbour",  # the sender is not a neighbour in the graph of that step (or sent for another graph)
+    "link_dropped",   # a state of a step at which the fault plan drops that link (never used for that step)
     "malformed",      # not a valid record (type, schema, length, size)
     "non_finite",     # NaN or infinity in a vector
     "version",        # another protocol version

@@ -5,6 +5,7 @@
     python tests/benchmarks/bench_runtime.py --ns 5 --windows 1,16,64 --reps 5
     python tests/benchmarks/bench_runtime.py --ns 5 --rerun off,save   # the cost of writing run.rrd
     python tests/benchmarks/bench_runtime.py --helics        # also HELICS peers, same session
+    python tests/benchmarks/bench_runtime.py --ns 5,20 --faults 0.3   # a 30 % Bernoulli plan vs none
 
 Each run is ``poscon run SCENARIO --rerun off`` as a user would start it (launcher, clock, leader
 and followers as processes, Zenoh peers on loopback); ``--rerun off,save`` runs both, repetitions
@@ -14,7 +15,11 @@ interleaved, and prints the rate of each (``save``: the clock also streams ``run
 - start-up: from spawning ``poscon run`` to the clock's first grant (step 0), wall clock;
 - follower RSS: the largest peak resident set (VmHWM) of any follower, read every 0.5 s; PSS
   (the process's share of shared pages) once per run, a few seconds in;
-- load: the 1-minute load average before each run (other work on the machine skews figures).
+- load: the 1-minute load average before each run (other work on the machine skews figures);
+- ``--faults P``: each run also under a plan dropping every link with probability P at every
+  step (``bernoulli``, ``links = "all"``, drawn from the run's seed), repetitions interleaved
+  with the fault-free ones, and the faulty rate as a share of the fault-free one (issue 11's
+  target: >= 90 % at P = 0.3).
 
 N = 20 and 50 use ``generate_scenario(N, seed=1, extra_edges=0)``: per graph a random spanning
 tree (mean degree ~2, like the HELICS ring), two graphs switched every 20 steps. HELICS numbers
@@ -36,6 +41,8 @@ import uuid
 from pathlib import Path
 
 TARGETS = {5: 2500, 20: 500, 50: 175}
+FAULT_RATE_TARGET = 0.9
+"""Steps/s under a 30 % Bernoulli plan, as a share of the fault-free steps/s (issue 11)."""
 STARTUP_TARGETS = {5: 3.0, 50: 15.0}
 FOLLOWER_PEAK_RSS_TARGET_MB = 70
 """A follower's peak resident set (VmHWM), shared libraries' pages included (tests/test_runtime.py)."""
@@ -96,12 +103,21 @@ def pss(pid: int) -> float | None:
         return None
 
 
+def bernoulli_plan(p: float, tmp: Path) -> Path:
+    """A plan losing every link with probability p at every step, for any scenario."""
+    path = tmp / f"bernoulli-{p:g}.toml"
+    path.write_text(f'[[fault]]\nkind = "bernoulli"\nlinks = "all"\np = {p!r}\n')
+    return path
+
+
 def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path, transport: str | None = None,
-            rerun: str = "off") -> dict:
+            rerun: str = "off", faults: Path | None = None) -> dict:
     run_id = "B" + uuid.uuid4().hex[:10]
     out = tmp / run_id
     argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
             "--run-id", run_id, "--rerun", rerun, "--quiet", "--mode", mode]
+    if faults is not None:
+        argv += ["--faults", str(faults)]
     if window is not None:
         argv += ["--window", str(window)]
     if transport is not None:
@@ -131,6 +147,7 @@ def one_run(scenario: str, steps: int, window: int | None, mode: str, tmp: Path,
             "startup_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
             "roll_call_s": rt.get("roll_call_s"), "rss_mb": rss, "pss_mb": pss_max, "load": load, "window": rt.get("window"),
             "mode": rt.get("mode"), "transport": transport or "default", "rerun": rerun,
+            "faults": faults is not None, "link_dropped": (s["dropped"]["total"] or {}).get("link_dropped", 0),
             "error": (s.get("error") or {}).get("message") or (stderr.strip()[-300:] if p.returncode else None)}
 
 
@@ -143,23 +160,28 @@ def run_helics(ns: list[int], reps: int) -> str:
     return "\n".join(lines) if lines else (cp.stdout[-500:] + cp.stderr[-500:])
 
 
-def report(n: int, w: int | None, transport: str | None, rerun: str, steps: int, runs: list[dict]) -> None:
+def report(n: int, w: int | None, transport: str | None, rerun: str, steps: int, runs: list[dict],
+           faults: str = "") -> float | None:
+    """Print one variant's line; returns its median steps/s (None: every run failed)."""
     ok = [r for r in runs if r["ok"]]
     if not ok:
-        print(f"N={n} W={w}: failed: {runs[-1].get('error')}", flush=True)
-        return
+        print(f"N={n} W={w} {faults}: failed: {runs[-1].get('error')}", flush=True)
+        return None
     rate = [r["steps_per_s"] for r in ok]
     start = [r["startup_s"] for r in ok]
     target = TARGETS.get(n)
     st = STARTUP_TARGETS.get(n)
-    print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} rerun={rerun:<4} W={ok[0]['window']:<3} T={steps:<6} "
+    print(f"N={n:<3} {ok[0]['mode']:<6} {transport or '':<4} rerun={rerun:<4} {faults or 'no faults':<11} "
+          f"W={ok[0]['window']:<3} T={steps:<6} "
           f"steps/s median {statistics.median(rate):7.0f} "
           f"[{', '.join(f'{v:.0f}' for v in rate)}]"
           + (f" (target {target})" if target else "")
           + f"  start-up median {statistics.median(start):.2f} s" + (f" (target {st:g})" if st else "")
           + f"  follower peak RSS max {max(r['rss_mb'] for r in ok):.0f} MB (target {FOLLOWER_PEAK_RSS_TARGET_MB}), "
           f"PSS max {max(r['pss_mb'] for r in ok):.0f} MB (target {FOLLOWER_PSS_TARGET_MB})"
-          + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}", flush=True)
+          + "  load " + ", ".join(f"{r['load']:.1f}" for r in ok) + f"  ok {len(ok)}/{len(runs)}"
+          + (f"  link_dropped {ok[0]['link_dropped']}" if faults else ""), flush=True)
+    return statistics.median(rate)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
                     "(repetitions interleaved; default: poscon run's)")
     ap.add_argument("--rerun", default="off", help="Rerun modes to compare, e.g. off,save (repetitions "
                     "interleaved; default off)")
+    ap.add_argument("--faults", type=float, default=None, metavar="P",
+                    help="also run each case under a Bernoulli plan losing every link with probability P "
+                         "(e.g. 0.3), interleaved, and print its rate as a share of the fault-free one")
     ap.add_argument("--helics", action="store_true", help="also run the HELICS peer benchmark (tcp core)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     a = ap.parse_args(argv)
@@ -180,12 +205,15 @@ def main(argv: list[str] | None = None) -> int:
     windows = [int(x) for x in a.windows.split(",")] if a.windows else [None]
     transports = a.transports.split(",") if a.transports else [None]
     reruns = a.rerun.split(",")
-    variants = [(t, r) for r in reruns for t in transports]
+    fault_modes = [False, True] if a.faults is not None else [False]
+    variants = [(t, r, f) for f in fault_modes for r in reruns for t in transports]
     print(f"# poscon runtime benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}  "
           f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME', '(poscon default)')}", flush=True)
     results = []
     with tempfile.TemporaryDirectory(prefix="poscon-bench-") as td:
         tmp = Path(td)
+        plan = bernoulli_plan(a.faults, tmp) if a.faults is not None else None
+        label = f"faults {100 * a.faults:g} %" if a.faults is not None else ""
         for n in ns:
             scen = scenario_for(n, tmp)
             steps = a.steps or DEFAULT_STEPS.get(n, 2000)
@@ -193,11 +221,20 @@ def main(argv: list[str] | None = None) -> int:
                 # repetitions interleaved across variants: a slow phase of the host hits each alike
                 by_variant: dict = {v: [] for v in variants}
                 for _ in range(a.reps):
-                    for t, r in variants:
-                        by_variant[(t, r)].append(one_run(scen, steps, w, a.mode, tmp, t, r))
-                for (t, r), runs in by_variant.items():
+                    for t, r, f in variants:
+                        by_variant[(t, r, f)].append(one_run(scen, steps, w, a.mode, tmp, t, r, plan if f else None))
+                medians = {}
+                for (t, r, f), runs in by_variant.items():
                     results += [dict(x, N=n, steps=steps) for x in runs]
-                    report(n, w, t, r, steps, runs)
+                    medians[(t, r, f)] = report(n, w, t, r, steps, runs, label if f else "")
+                for t, r, f in variants:
+                    if not f:
+                        continue
+                    base, faulty = medians[(t, r, False)], medians[(t, r, True)]
+                    if base and faulty:
+                        print(f"N={n:<3} W={w or 'default'} {label}: {faulty:.0f} steps/s = {100 * faulty / base:.0f} % "
+                              f"of the fault-free {base:.0f} steps/s (target >= {100 * FAULT_RATE_TARGET:.0f} %)",
+                              flush=True)
         if a.helics:
             print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
     if a.json:

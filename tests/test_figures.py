@@ -1,0 +1,176 @@
+"""Figures of long runs: the min/max envelope keeps every extreme, negative entries stay marked, and
+the helper process draws exactly what the in-process code draws."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from poscon.coordinator.viz import figure_job
+from poscon.coordinator.viz.figure_job import FigureJob
+from poscon.coordinator.viz.figures import (NAMES, WIDTH_PX, envelope, make_figures, negative_marks,
+                                            write_figures)
+from poscon.shared.model.load import load_scenario
+from poscon.shared.record.derived import POSITIVITY_TOL
+from poscon.shared.record.trajectory import FollowerTrace, Trajectory
+from poscon.shared.sim.simulator import simulate
+from poscon.shared.theory.design import resolve_design
+
+N = 10**5
+SPIKE = 61_803
+
+
+def positive_series(n: int = N, seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return 1.0 + np.sin(np.arange(n) * 0.01) + 0.1 * rng.random(n)
+
+
+def run_extremes(v: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per run of ceil(n / width) samples, the min and the max, by brute force."""
+    c = -(-len(v) // width)
+    starts = np.arange(0, len(v), c)
+    return np.minimum.reduceat(v, starts), np.maximum.reduceat(v, starts)
+
+
+def test_one_negative_step_among_1e5_survives_decimation():
+    k = np.arange(N)
+    v = positive_series()
+    v[SPIKE] = -0.25
+    kk, vv = envelope(k, v)
+    assert len(vv) <= 2 * WIDTH_PX < N
+    assert vv.min() == -0.25 and kk[np.argmin(vv)] == SPIKE  # the minimum, at its own step
+    assert vv.max() == v.max() and kk[np.argmax(vv)] == np.argmax(v)
+    assert np.all(np.diff(kk) >= 0)  # time order
+    np.testing.assert_array_equal(vv, v[kk])  # only real samples, at their own steps
+    lo, hi = run_extremes(v, WIDTH_PX)
+    # every pixel column keeps its own min and max
+    pairs = vv.reshape(-1, 2)
+    np.testing.assert_array_equal(pairs.min(axis=1), lo)
+    np.testing.assert_array_equal(pairs.max(axis=1), hi)
+
+
+@pytest.mark.parametrize("n", [N, N + 1, 2 * WIDTH_PX + 1, 7 * WIDTH_PX - 3])
+def test_every_column_keeps_its_min_and_max(n):
+    v = positive_series(n, seed=n)
+    v[n // 3] = 1e-300  # a dip to the log axis' floor (observer errors)
+    v[n - 1] = 9.0  # the very last sample
+    kk, vv = envelope(np.arange(n), v)
+    lo, hi = run_extremes(v, WIDTH_PX)
+    pairs = vv.reshape(-1, 2)
+    np.testing.assert_array_equal(pairs.min(axis=1), lo)
+    np.testing.assert_array_equal(pairs.max(axis=1), hi)
+    assert 1e-300 in vv and vv[-1] == 9.0 and kk[-1] == n - 1
+    # on a log axis the same samples are the extremes: log is monotone
+    np.testing.assert_array_equal(np.log10(pairs).min(axis=1), np.log10(lo))
+
+
+@pytest.mark.parametrize("n", [1, 5, WIDTH_PX - 1, WIDTH_PX, 2 * WIDTH_PX])
+def test_decimation_is_the_identity_for_short_series(n):
+    k = np.arange(n)
+    v = positive_series(n)
+    kk, vv = envelope(k, v)
+    assert kk is k and vv is v
+
+
+def test_negative_marks_one_per_column_holding_a_negative_entry():
+    v = positive_series().reshape(-1, 1).repeat(2, axis=1)
+    v[SPIKE, 1] = -0.25
+    v[10:20, 0] = -1e-3  # ten negative steps inside one pixel column: one cross, at the lowest
+    v[15, 0] = -2e-3
+    v[30_000, 0] = -POSITIVITY_TOL / 2  # rounding, not a sign change
+    mk, mv = negative_marks(np.arange(N), v)
+    assert sorted(zip(mk.tolist(), mv.tolist())) == [(15, -2e-3), (SPIKE, -0.25)]
+    # short series: every negative entry is crossed
+    mk, mv = negative_marks(np.arange(100), v[:100])
+    assert sorted(mk.tolist()) == list(range(10, 20))
+
+
+def long_trajectory(n: int = N) -> Trajectory:
+    """Two followers, n samples, follower 2's x_2 negative at the single step SPIKE (or n // 2)."""
+    k = np.arange(n)
+    base = positive_series(n)
+    x0 = np.stack([base, base[::-1]], axis=1)
+    fol = {}
+    for i in (1, 2):
+        x = np.stack([base, base * 0.5 + i, base[::-1]], axis=1)
+        if i == 2:
+            x[SPIKE if n > SPIKE else n // 2, 1] = -0.25
+        w = x0 + 1e-3 * np.exp(-k / 1e4)[:, None] * i
+        y = x[:, 0]
+        fol[i] = FollowerTrace(x=x, w=w, y=y, e=y - x0[:, 0], u=np.zeros(n), eta=None)
+    return Trajectory(k=k, sigma=np.zeros(n - 1, dtype=np.int64), x0=x0, y0=x0[:, 0], followers=fol,
+                      graph_names=("G",), controller="state")
+
+
+def test_figures_of_a_long_run_show_and_cross_the_single_negative_step():
+    figs = make_figures(long_trajectory(), title="spike")
+    ax = figs["plant_state"].axes[0]
+    assert ax.get_title().endswith(": 1 negative entries")
+    lines = {ln.get_label(): ln for ln in ax.lines}
+    x22 = lines["x_2,2"]
+    assert len(x22.get_ydata()) <= 2 * WIDTH_PX and min(x22.get_ydata()) == -0.25
+    assert x22.get_xdata()[np.argmin(x22.get_ydata())] == SPIKE
+    cross = lines["negative entry"]
+    assert list(cross.get_xdata()) == [SPIKE] and list(cross.get_ydata()) == [-0.25]
+    ax = figs["min_state"].axes[0]
+    cross = [ln for ln in ax.lines if ln.get_label() == "negative entry"][0]
+    assert list(cross.get_xdata()) == [SPIKE] and list(cross.get_ydata()) == [-0.25]
+    assert ax.get_ylim()[0] < -0.25  # the spike is inside the view
+    assert figs["observer_error"].axes[0].get_yscale() == "log"
+    assert set(figs) == set(NAMES)
+
+
+def test_a_short_run_crosses_every_negative_entry():
+    sc = load_scenario("paper")
+    traj = simulate(sc, resolve_design(sc), steps=60, seed=4)
+    x = traj.followers[2].x
+    n_neg = int(np.count_nonzero(x < -POSITIVITY_TOL))
+    assert n_neg > 0  # the published gains drive x_2 negative
+    ax = make_figures(traj, names=("plant_state",))["plant_state"].axes[0]
+    cross = [ln for ln in ax.lines if ln.get_label() == "negative entry"][0]
+    assert len(cross.get_xdata()) == n_neg and ax.get_title().endswith(f": {n_neg} negative entries")
+
+
+def test_the_helper_draws_the_same_files_as_in_process(tmp_path):
+    traj = long_trajectory(20_000)
+    with FigureJob() as job:
+        got = job.write(traj, tmp_path / "job", title="t")
+    ref = write_figures(traj, tmp_path / "ref", title="t")
+    assert [p.name for p in got] == [p.name for p in ref] == [f"{n}.png" for n in NAMES]
+    for a, b in zip(got, ref):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_a_helper_that_dies_is_replaced_by_in_process_drawing(tmp_path):
+    traj = long_trajectory(3000)
+    job = FigureJob()
+    job._proc.kill()
+    paths = job.write(traj, tmp_path, title="t")
+    assert all(p.stat().st_size > 0 for p in paths) and len(paths) == len(NAMES)
+    paths = FigureJob(helper=False).write(traj, tmp_path / "none")
+    assert all(p.exists() for p in paths)
+
+
+def test_closing_an_unused_job_ends_its_helper():
+    job = FigureJob()
+    proc = job._proc
+    job.close()
+    assert proc.poll() is not None
+    job.close()  # idempotent
+
+
+def test_split_gives_every_figure_to_exactly_one_process():
+    a, b = figure_job.split(NAMES)
+    assert a + b == NAMES and len(a) - len(b) in (0, 1)
+
+
+def test_matplotlib_is_loaded_only_when_a_figure_is_made():
+    code = ("import json, sys; import poscon.coordinator.viz.figures, poscon.coordinator.viz.figure_job; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'scipy')))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == []
