@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from poscon.agents.base import AgentBase
-from poscon.agents.links import StepLinks, own_rows, step_links
+from poscon.agents.links import StepLinks, links_for, own_rows
 from poscon.shared.errors import ProtocolError, RunError
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.gains import FollowerGains
@@ -88,6 +88,8 @@ class FollowerAgent(AgentBase):
         """Steps a received state is kept after its own: MAX_DELAY in a run with delays, else 0."""
         self.links_at: dict[int, StepLinks] = {}
         """step -> its in-links, for the steps where the plan drops or delays one (kept as sigma)."""
+        self.links_cache: dict = {}
+        """The shared ``StepLinks`` of steps with drops only (``links.links_for``)."""
         self.inbox: dict[int, dict[tuple[int, int], np.ndarray]] = {}
         """step -> {(sender, graph of its key): w (1, n0)}."""
         self.lead: dict[int, np.ndarray] = {}
@@ -150,7 +152,9 @@ class FollowerAgent(AgentBase):
     def _read_at(self, j: int, p: int, s: int) -> bool:
         """Whether step s (graph p) waited for w_j(s) itself (not dropped, not delayed)."""
         sl = self.links_at.get(s)
-        return j in self.nbrs[p] if sl is None else (j, s) in sl.reads
+        if sl is None:
+            return j in self.nbrs[p]
+        return (j, s) in sl.reads if sl.reads is not None else j in sl.nb
 
     def _accept(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
         """File w_j(s), sent for graph p, while a step may use it; else count why not. A state of
@@ -195,7 +199,8 @@ class FollowerAgent(AgentBase):
                          "without --delays (it keeps no earlier states)", agent=self.name, step=min(late))
             self._fail(e)
             raise e  # the grant is not used: no step may run without its delays
-        new = {k: step_links(self.nbrs[g.sigma[k - g.first]], k, cut.get(k, ()), late.get(k, {}))
+        nbrs, cache, first = self.nbrs, self.links_cache, g.first
+        new = {k: links_for(cache, nbrs[g.sigma[k - first]], g.sigma[k - first], k, cut.get(k, []), late.get(k, {}))
                for k in cut.keys() | late.keys() if k >= self.sigma_floor}
         for k, sl in new.items():  # all or nothing: step_links raised before, if a row did not fit
             self.links_at.setdefault(k, sl)  # a repeated step keeps what the first grant said, as sigma
@@ -222,7 +227,11 @@ class FollowerAgent(AgentBase):
                 break
             p = self.sigma[k]
             sl = self.links_at.get(k) if self.links_at else None
-            if sl is not None:  # a planned fault on one of our in-links at step k
+            if sl is None:
+                nb, need, hears = self.nbrs[p], self.need[p], self.hears_leader[p]
+            elif sl.reads is None:  # links dropped at step k: the kept ones
+                nb, need, hears = sl.nb, sl.need, sl.hears_leader
+            else:  # links delayed at step k: states of earlier steps
                 vals = self._gather(sl)
                 if vals is None:
                     break
@@ -230,13 +239,12 @@ class FollowerAgent(AgentBase):
                 continue
             box = self.inbox.get(k, _EMPTY)
             lead = self.lead.get(k)
-            if lead is None and self.hears_leader[p]:
+            if lead is None and hears:
                 break
-            for key in self.need[p]:
+            for key in need:
                 if key not in box:
                     break
             else:
-                nb = self.nbrs[p]
                 self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
                 continue
             break  # a neighbour's w(k) is still missing
@@ -273,8 +281,8 @@ class FollowerAgent(AgentBase):
         self.last_step = k
 
     def _gather(self, sl: StepLinks) -> list[np.ndarray] | None:
-        """The (1, n0) rows step k reads on its kept links (of step k, or k - d), or None while
-        one is missing."""
+        """The (1, n0) rows a step with delays reads on its kept links (of step k, or k - d), or
+        None while one is missing."""
         vals = []
         for j, s in sl.reads:
             if j == keys.LEADER_ID:
@@ -295,13 +303,16 @@ class FollowerAgent(AgentBase):
         box = self.inbox.get(k)
         if not box:
             return
-        sl = self.links_at.get(k)
-        for (j, q) in list(box):
-            if q != p:
+        sl = self.links_at.get(k) if self.links_at else None
+        wrong = None
+        for key in box:
+            if key[1] != p:
                 self.drops.add("not_neighbour")
-                del box[(j, q)]  # never read: a delayed read asks for (j, sigma(k))
-            elif sl is not None and j in sl.cut:
+                wrong = [key] if wrong is None else wrong + [key]
+            elif sl is not None and key[0] in sl.cut:
                 self.drops.add("link_dropped")
+        for key in wrong or ():
+            del box[key]  # never read: a delayed read asks for (j, sigma(k))
 
     def _advance(self, k: int, p: int, nb: tuple[int, ...], vals: list[np.ndarray]) -> None:
         """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1), from

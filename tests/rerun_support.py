@@ -151,47 +151,68 @@ def verify(path: Path) -> subprocess.CompletedProcess:
 def feed(sink: RerunSink, traj: Trajectory, sc: Scenario, start: int = 0, stop: int | None = None,
          batch: int = 1) -> list[float]:
     """log_block steps start..stop-1 of traj, ``batch`` steps per call (as a recorder does), with
-    the scenario's row layout; returns each call's duration in seconds."""
+    the scenario's row layout and the fault record of each call's steps; returns each call's
+    duration in seconds."""
     rec = record_rows(traj, Shapes.of(sc))
     stop = len(rec.sigma) if stop is None else stop
     times = []
     for a in range(start, stop, batch):
         b = min(stop, a + batch)
         rows = {fid: r[a:b] for fid, r in rec.rows.items()}
+        faults = None if rec.faults is None else rec.faults.block(a, b)
         t = time.perf_counter()
-        sink.log_block(a, rec.sigma[a:b], rec.x0[a:b], rows)
+        sink.log_block(a, rec.sigma[a:b], rec.x0[a:b], rows, faults)
         times.append(time.perf_counter() - t)
     return times
 
 
+def absent_rows(traj: Trajectory) -> dict[int, np.ndarray]:
+    """follower id -> (T+1,) bool: the steps the sink does not log for it, those of its absences
+    [start, stop) in the fault record, and step T too if it never came back."""
+    T = traj.steps
+    out: dict[int, np.ndarray] = {}
+    if traj.faults is None:
+        return out
+    for i, start, stop in np.asarray(traj.faults["fault_absent"]).tolist():
+        m = out.setdefault(i, np.zeros(T + 1, dtype=bool))
+        m[start:stop] = True
+        if stop == T:
+            m[T] = True
+    return out
+
+
 def assert_matches(rec: dict, sc: Scenario, traj: Trajectory) -> None:
-    """Every step of every follower in the recording, equal to the trajectory's arrays."""
+    """Every step of every follower in the recording, equal to the trajectory's arrays (an absent
+    follower's steps not logged at all), and the graph rows of ``assert_graph``."""
     T = traj.steps
     ks = np.arange(T + 1)
+    absent = absent_rows(traj)
     for name, arr in (("leader/x0", traj.x0), ("leader/y0", traj.y0.reshape(T + 1, -1))):
         s, v = scalars(rec, name)
         np.testing.assert_array_equal(s, ks)
         np.testing.assert_array_equal(v, arr, err_msg=name)
     for fid, f in traj.followers.items():
         b = f"followers/{fid}"
+        shown = ~absent.get(fid, np.zeros(T + 1, dtype=bool))
         for comp, arr in (("x", f.x), ("w", f.w), ("y", f.y.reshape(T + 1, -1)), ("e", f.e.reshape(T + 1, -1)),
                           ("eta", f.eta), ("u", f.u.reshape(T, -1))):
             if arr is None:
                 assert f"/{b}/{comp}" not in rec
                 continue
             s, v = scalars(rec, f"{b}/{comp}")
-            np.testing.assert_array_equal(s, ks[: len(arr)], err_msg=f"{b}/{comp} steps")
-            np.testing.assert_array_equal(v, arr, err_msg=f"{b}/{comp} values")
+            at = shown[: len(arr)]
+            np.testing.assert_array_equal(s, ks[: len(arr)][at], err_msg=f"{b}/{comp} steps")
+            np.testing.assert_array_equal(v, arr[at], err_msg=f"{b}/{comp} values")
         s, v = scalars(rec, f"{b}/observer_error")
-        np.testing.assert_array_equal(s, ks)
-        np.testing.assert_array_equal(v[:, 0], derived.observer_error(traj.x0, f.w))
+        np.testing.assert_array_equal(s, ks[shown])
+        np.testing.assert_array_equal(v[:, 0], derived.observer_error(traj.x0, f.w)[shown])
         s, v = scalars(rec, f"{b}/min_x")
-        np.testing.assert_array_equal(s, ks)
-        np.testing.assert_array_equal(v[:, 0], f.x.min(axis=1))
+        np.testing.assert_array_equal(s, ks[shown])
+        np.testing.assert_array_equal(v[:, 0], f.x.min(axis=1)[shown])
         # negative-entry markers exactly where some entry of x, w or eta is below -POSITIVITY_TOL
         parts = [f.x, f.w] + ([f.eta] if f.eta is not None else [])
         lows = np.concatenate(parts, axis=1).min(axis=1)
-        want = np.flatnonzero(lows < -POSITIVITY_TOL)
+        want = np.flatnonzero((lows < -POSITIVITY_TOL) & shown)
         got = scalars(rec, f"{b}/negative") if f"/{b}/negative" in rec else (np.array([], int), np.zeros((0, 1)))
         np.testing.assert_array_equal(got[0], want)
         np.testing.assert_array_equal(got[1].reshape(-1), lows[want])
@@ -208,13 +229,53 @@ def edge_rows(rec: dict, entity: str = "/graph") -> dict[int, set[tuple[str, str
             for s, v in rec[entity]["GraphEdges:edges"]}
 
 
-def assert_graph(rec: dict, sc: Scenario, traj: Trajectory) -> None:
-    """Graph rows exactly at the steps where sigma changes, holding the arcs of that graph."""
+def overlay_rows(rec: dict) -> dict[int, tuple[set[tuple[str, str]], set[str]]]:
+    """graph/dropped by step: (the arcs marked unused, from their marks' node ids "j→i", the
+    followers marked absent)."""
+    out = {}
+    for s, ids in rec["/graph/dropped"]["GraphNodes:node_ids"]:
+        arcs = {tuple(n.split("→")) for n in ids if "→" in n}
+        out[s] = (arcs, {n for n in ids if "→" not in n})
+    return out
+
+
+def expected_graph(sc: Scenario, traj: Trajectory) -> dict[int, tuple[set, set, set]]:
+    """The graph rows a recording of traj must hold: step -> (arcs drawn, arcs marked unused,
+    followers marked absent), at step 0 and wherever sigma, the links not used (the fault
+    record's effective graph) or the absent followers change."""
+    from poscon.shared.model.fault_realization import realization_from_arrays
+
     sig = np.asarray(traj.sigma)
-    switch = [0] + [k for k in range(1, len(sig)) if sig[k] != sig[k - 1]]
-    assert [s for s, _ in rec["/graph"]["GraphEdges:edges"]] == switch
+    real = None if traj.faults is None else realization_from_arrays(traj.faults, sc, sig)
+    rows: dict[int, tuple[set, set, set]] = {}
+    last = None
+    for k in range(len(sig)):
+        unused = set() if real is None else {(str(j), str(i)) for j, i in real.dropped(k).tolist()}
+        gone = set() if real is None else {str(i) for i in real.absent_at(k).tolist()}
+        key = (int(sig[k]), frozenset(unused), frozenset(gone))
+        if key != last:
+            marked = {a for a in unused if not set(a) & gone}
+            rows[k] = (expected_arcs(sc, int(sig[k])) - unused, marked, gone)
+            last = key
+    return rows
+
+
+def assert_graph(rec: dict, sc: Scenario, traj: Trajectory) -> None:
+    """Graph rows exactly where sigma or the effective graph changes, holding the arcs in use;
+    under faults, graph/dropped at each of them from the first unused link on: a mark per unused
+    arc (those of absent followers aside) and the absent followers."""
+    want = expected_graph(sc, traj)
+    assert [s for s, _ in rec["/graph"]["GraphEdges:edges"]] == list(want)
     for s, got in edge_rows(rec).items():
-        assert got == expected_arcs(sc, int(sig[s])), f"step {s}"
+        assert got == want[s][0], f"step {s}"
+    faulty = [s for s, (_, marked, gone) in want.items() if marked or gone]
+    if not faulty:
+        assert "/graph/dropped" not in rec
+        return
+    overlay = overlay_rows(rec)
+    assert list(overlay) == [s for s in want if s >= faulty[0]]
+    for s, (arcs, gone) in overlay.items():
+        assert (arcs, gone) == want[s][1:], f"graph/dropped at step {s}"
 
 
 def assert_live_and_saved_match(live: dict, out: Path, sc: Scenario, traj: Trajectory) -> None:

@@ -27,6 +27,12 @@ def test_result_is_the_command_lines_json_and_table(study, tmp_path, capsys):
     assert table.startswith(str(study) + "\n")
 
 
+def test_json_without_a_sweep_keeps_its_shape(study):
+    assert list(study.to_dict()) == ["scenario", "runs", "seed", "steps", "controller", "mu", "initial_range",
+                                     "any_negative_fraction", "followers", "min_state_per_run"]
+    assert study.sweep is None
+
+
 def test_counts_agree_with_the_per_run_minima(study):
     mins = study.min_state_per_run
     assert study.runs == len(mins) == 8 and sorted(study.followers) == [1, 2, 3, 4, 5]

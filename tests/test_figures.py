@@ -137,7 +137,8 @@ def test_a_short_run_crosses_every_negative_entry():
 
 def test_the_helper_draws_the_same_files_as_in_process(tmp_path):
     traj = long_trajectory(20_000)
-    with FigureJob() as job:
+    with FigureJob(helper=True) as job:
+        assert job._proc is not None
         got = job.write(traj, tmp_path / "job", title="t")
     ref = write_figures(traj, tmp_path / "ref", title="t")
     assert [p.name for p in got] == [p.name for p in ref] == [f"{n}.png" for n in NAMES]
@@ -147,7 +148,7 @@ def test_the_helper_draws_the_same_files_as_in_process(tmp_path):
 
 def test_a_helper_that_dies_is_replaced_by_in_process_drawing(tmp_path):
     traj = long_trajectory(3000)
-    job = FigureJob()
+    job = FigureJob(helper=True)
     job._proc.kill()
     paths = job.write(traj, tmp_path, title="t")
     assert all(p.stat().st_size > 0 for p in paths) and len(paths) == len(NAMES)
@@ -156,7 +157,7 @@ def test_a_helper_that_dies_is_replaced_by_in_process_drawing(tmp_path):
 
 
 def test_closing_an_unused_job_ends_its_helper():
-    job = FigureJob()
+    job = FigureJob(helper=True)
     proc = job._proc
     job.close()
     assert proc.poll() is not None

@@ -18,8 +18,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from poscon.agents.follower import FollowerAgent
-from poscon.agents.links import step_links
-from poscon.coordinator.runtime.faults import PlannedFaults, link_changes, run_plan, run_realization
+from poscon.agents.links import links_for, step_links
+from poscon.coordinator.runtime.faults import PlannedFaults, run_plan, run_realization
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.fault_realization import cut_record
 from poscon.shared.model.faults import MAX_DELAY, graph_links, loads_faults
@@ -236,12 +236,16 @@ def test_a_grant_whose_faults_do_not_fit_the_graph_is_dropped_as_malformed():
     assert all(d[i] == ({"link_dropped": want[i]} if want[i] else {}) for i in sc.ids), d
 
 
-def test_step_links_refuse_a_fault_on_a_link_of_another_graph():
-    sl = step_links((0, 2, 4), 7, [2], {4: 3})
-    assert sl.nb == (0, 4) and sl.reads == ((0, 7), (4, 4)) and sl.cut == frozenset({2})
+def test_step_links_keep_order_and_refuse_a_fault_on_a_link_of_another_graph():
+    sl = step_links((0, 2, 4, 6), 1, 7, [2], {4: 3})
+    assert sl.nb == (0, 4, 6) and sl.reads == ((0, 7), (4, 4), (6, 7)) and sl.cut == frozenset({2})
+    assert sl.need == ((4, 1), (6, 1)) and sl.hears_leader
+    cache: dict = {}
+    a, b = links_for(cache, (0, 2, 4), 1, 7, [0, 4], {}), links_for(cache, (0, 2, 4), 1, 9, [0, 4], {})
+    assert a is b and a.nb == (2,) and a.reads is None and not a.hears_leader  # drops only: shared
     for cut, late in (([3], {}), ([], {5: 1}), ([2], {2: 1})):
         with pytest.raises(ProtocolError) as ei:
-            step_links((0, 2, 4), 7, cut, late)
+            step_links((0, 2, 4), 0, 7, cut, late)
         assert ei.value.reason == "malformed"
 
 
@@ -263,47 +267,34 @@ def test_a_follower_without_delays_refuses_a_plan_with_delays():
 # -- the record ----------------------------------------------------------------------------------
 
 
-class MarkingSink:
-    """Keeps every call in order: blocks (first, steps) and link marks (k, src, dst, state)."""
+class FaultSink:
+    """Keeps what every ``log_block`` call was given of the steps and of the fault record."""
 
     def __init__(self) -> None:
-        self.calls: list[tuple] = []
+        self.calls: list[tuple[int, int, object]] = []
 
-    def log_block(self, first, sigma, x0, rows) -> None:
-        self.calls.append(("block", first, len(sigma)))
-
-    def mark_link(self, k, src, dst, state) -> None:
-        self.calls.append(("mark", k, src, dst, state))
+    def log_block(self, first, sigma, x0, rows, faults=None) -> None:
+        self.calls.append((first, len(sigma), faults))
 
 
-def marks_by_stepping(real) -> list[tuple[int, int, int, str]]:
-    """Link state changes found step by step from ``dropped(k)`` (the other route to ``link_changes``)."""
-    out, before = [], set()
-    for k in range(real.T):
-        now = {tuple(r) for r in real.dropped(k).tolist()}
-        out += [(k, j, i, "dropped") for j, i in sorted(now - before)]
-        out += [(k, j, i, "ok") for j, i in sorted(before - now)]
-        before = now
-    return sorted(out)
-
-
-def test_the_sink_sees_each_link_leave_and_rejoin_the_graph_before_that_steps_block():
+def test_the_sink_gets_each_blocks_fault_rows_with_the_block():
+    """The sink draws the effective graph from the fault rows of the steps it is handed: every
+    drop and delay row reaches it once, in the call holding its step (as ``poscon replay``)."""
     sc = load_scenario("paper")
-    sink = MarkingSink()
-    run, real = faulty_run(sc, hand_design(sc, 0.3), PLANS["drop"] + PLANS["gilbert"], T=140, seed=21,
+    sink = FaultSink()
+    run, real = faulty_run(sc, hand_design(sc, 0.3), PLANS["drop"] + PLANS["delay"], T=140, seed=21,
                            window=16, sink=sink)
     run.run()
-    assert run.clock.error is None
-    marks = [c[1:] for c in sink.calls if c[0] == "mark"]
-    assert sorted(marks) == marks_by_stepping(real) == sorted(map(tuple, (
-        (k, j, i, "dropped" if s else "ok") for k, j, i, s in link_changes(real).tolist())))
-    assert {m[3] for m in marks} == {"dropped", "ok"}
-    fed = -1
-    for c in sink.calls:
-        if c[0] == "block":
-            fed = c[1] + c[2] - 1
-        else:
-            assert c[1] > fed, c  # marked before the block that holds its step
+    assert run.clock.error is None and len(sink.calls) > 1
+    drops, delays = [], []
+    for first, n, f in sink.calls:
+        if f is None:
+            continue
+        assert all(first <= k < first + n for k in f.drops[:, 0].tolist() + f.delays[:, 0].tolist())
+        drops += f.drops.tolist()
+        delays += f.delays.tolist()
+    assert drops == real.drops.tolist() and delays == real.delays.tolist()
+    assert [c[0] for c in sink.calls] == sorted(c[0] for c in sink.calls)
 
 
 def test_an_aborted_faulty_run_keeps_the_faults_of_the_steps_it_has(tmp_path):

@@ -1,8 +1,8 @@
-"""coordinator/viz/encoding.py and report.py: the columns sent to Rerun, and the run/info page.
+"""coordinator/viz/columns.py, encoding.py and report.py: the columns sent to Rerun, and the run/info page.
 
-The encoder builds its Scalars and GraphEdges columns from Rerun's public parts (``ComponentColumn``,
-the archetypes' descriptors, the component batches) instead of calling the archetypes'
-``columns()`` for every entity of every block. These tests fail if that ever stops being the
+The encoder builds its Scalars, GraphEdges and GraphNodes columns from Rerun's public parts
+(``ComponentColumn``, the archetypes' descriptors, the component batches, Arrow arrays) instead of
+calling the archetypes' ``columns()`` for every entity of every block. These tests fail if that ever stops being the
 column ``columns()`` would build: the descriptor and the Arrow data must be equal.
 """
 
@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from poscon.coordinator.viz.encoding import MAX_NEGATIVE_SHOWN, EdgeColumns, negative_text, scalar_column
+from poscon.coordinator.viz.columns import edge_column, node_columns, scalar_column
+from poscon.coordinator.viz.encoding import MAX_NEGATIVE_SHOWN, negative_text
 from poscon.coordinator.viz.report import checks_markdown, info_markdown
 
 from .conftest import hand_design
@@ -39,14 +40,25 @@ def test_edge_column_is_the_public_graph_edges_column():
 
     g1 = (("0", "1"), ("1", "2"), ("2", "3"))
     g2 = (("0", "2"), ("3", "1"))
-    cols = EdgeColumns()
-    for rows in ([g1], [g1, g2, g1], [g2, (), g2], [()]):
+    many = [tuple((str(i), str(j)) for j in range(i % 3 + 1)) + (("x", str(i)),) for i in range(70)]
+    for rows in ([g1], [g1, g2, g1], [g2, (), g2], [()], many):
         [want] = list(rr.GraphEdges.columns(edges=[e for r in rows for e in r]).partition([len(r) for r in rows]))
-        assert_same_column(cols.column(rows), want)
-    # more distinct rows than are cached: still the same column
-    many = [tuple((str(i), str(j)) for j in range(i % 3 + 1)) + (("x", str(i)),) for i in range(EdgeColumns.MAX_CACHED + 5)]
-    [want] = list(rr.GraphEdges.columns(edges=[e for r in many for e in r]).partition([len(r) for r in many]))
-    assert_same_column(cols.column(many), want)
+        assert_same_column(edge_column(rows), want)
+
+
+def test_node_columns_are_the_public_graph_nodes_columns():
+    import rerun as rr
+
+    rows = [[("1", "1", (1.0, 2.5), (214, 39, 40), 5.0), ("2", "2 absent", (-3.0, 4.0), (90, 90, 90), 5.0)], [],
+            [("0", "leader", (0.0, -120.0), (1, 2, 3), 5.0)]]
+    flat = [nd for r in rows for nd in r]
+    want = list(rr.GraphNodes.columns(node_ids=[nd[0] for nd in flat], labels=[nd[1] for nd in flat],
+                                      positions=[nd[2] for nd in flat], colors=[nd[3] for nd in flat],
+                                      radii=[nd[4] for nd in flat]).partition([len(r) for r in rows]))
+    got = node_columns(rows)
+    assert len(got) == len(want) == 5
+    for g, w in zip(got, want):
+        assert_same_column(g, w)
 
 
 def test_negative_text_names_the_first_entries_and_counts_the_rest():

@@ -29,8 +29,8 @@ from poscon.shared.record.trajectory import Trajectory
 
 from .conftest import hand_design
 from .rerun_support import (QUICK, QUICK_MEDIAN, SERVER_DEADLINE, assert_graph, assert_live_and_saved_match,
-                            assert_matches, edge_rows, expected_arcs, feed, free_port, read_recording, rerun_server,
-                            scalars, static_entities, threading_wait, verify, wait_for_rows)
+                            assert_matches, edge_rows, expected_arcs, feed, free_port, overlay_rows, read_recording,
+                            rerun_server, scalars, static_entities, threading_wait, verify, wait_for_rows)
 
 
 @pytest.fixture(scope="module")
@@ -229,10 +229,10 @@ def test_dropped_links_are_drawn_apart_and_restored(run, tmp_path):
     assert ("2", "3") in expected_arcs(sc, p)
     assert edges[25] == expected_arcs(sc, p) - {("2", "3")}
     assert edges[30] == expected_arcs(sc, p)
-    dropped = edge_rows(out, "/graph/dropped")
-    assert dropped[25] == {("2", "3")} and dropped[30] == set()
-    texts = [t[0] for _, t in out["/events"]["TextLog:text"]]
-    assert any("link 2 → 3 dropped" in t for t in texts) and any("link 2 → 3 ok" in t for t in texts)
+    dropped = overlay_rows(out)
+    assert dropped[25] == ({("2", "3")}, set()) and dropped[30] == (set(), set())
+    lines = [(k, t[0]) for k, t in out["/events"]["TextLog:text"]]
+    assert (25, "step 25: link 2 → 3 dropped") in lines and (30, "step 30: link 2 → 3 restored") in lines
 
 
 def test_negative_entries_become_events_and_markers(run, tmp_path):

@@ -4,8 +4,8 @@
 in ``poscon simulate``) and refuses what the runtime does not do yet (crash, freeze); the clock
 realizes it once for the run's switching signal and seed -- the call the simulator's caller makes
 (``fault_realization.realize``) -- and sends each open step's drops and delays with its grants
-(``PlannedFaults.rows``). The recorder keeps the realization's record arrays and tells the Rerun
-sink where a link's state changes (``link_changes``).
+(``PlannedFaults.rows``). The recorder keeps the realization's record arrays (``trajectory.npz``)
+and hands the Rerun sink each block's part of them.
 """
 
 from __future__ import annotations
@@ -80,23 +80,3 @@ class PlannedFaults:
         d = r.drops[r.drop_offsets[first]:r.drop_offsets[last + 1]]
         e = r.delays[r.delay_offsets[first]:r.delay_offsets[last + 1]]
         return tuple(map(tuple, d.tolist())), tuple(map(tuple, e.tolist()))
-
-
-def link_changes(real: FaultRealization) -> np.ndarray:
-    """(M, 4) rows [k, j, i, dropped]: from step k on link j -> i is dropped (1) or back (0),
-    sorted by k: where a drop run of a link starts, and the step after it ends (if before T)."""
-    d = np.asarray(real.drops, dtype=np.int64)
-    if not len(d):
-        return np.zeros((0, 4), dtype=np.int64)
-    order = np.lexsort((d[:, 0], d[:, 2], d[:, 1]))  # by link, then step
-    d = d[order]
-    same = (d[1:, 1] == d[:-1, 1]) & (d[1:, 2] == d[:-1, 2])
-    starts = np.ones(len(d), dtype=bool)
-    starts[1:] = ~(same & (d[1:, 0] == d[:-1, 0] + 1))
-    ends = np.ones(len(d), dtype=bool)
-    ends[:-1] = ~(same & (d[1:, 0] == d[:-1, 0] + 1))
-    on = np.column_stack([d[starts], np.ones(int(starts.sum()), dtype=np.int64)])
-    off = d[ends & (d[:, 0] + 1 < real.T)].copy()
-    off[:, 0] += 1
-    out = np.concatenate([on, np.column_stack([off, np.zeros(len(off), dtype=np.int64)])])
-    return out[np.argsort(out[:, 0], kind="stable")]

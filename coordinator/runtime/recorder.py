@@ -8,8 +8,8 @@ leader's x0, and sigma(k) of every step it granted. The recorder
   stored, no copy and no per-step dicts), when the clock says they are complete;
 - under a fault plan, keeps the realization's record arrays (``fault_drops``, ``fault_delays``,
   ``fault_absent``: the effective graph of every step) for ``trajectory.npz``, cut to the steps
-  recorded, and marks on the sink each link leaving and rejoining the graph (``mark_link``) with
-  the block of the step where its state changes;
+  recorded, and hands the sink each block's part of them (``viz.faults.FaultRecord.block``, as
+  ``poscon replay`` does), so the view shows each link leave and rejoin the graph;
 - builds the ``Trajectory`` of the complete steps (``trajectory_from_rows``) and writes the run
   directory (``write_run_dir``, every file atomic), with the runtime part of ``summary.json``
   (status, drops, timings) composed from the clock's ``Outcome``, and under a plan the
@@ -29,7 +29,7 @@ from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from poscon.coordinator.runtime.faults import link_changes
+from poscon.coordinator.viz.faults import BlockFaults, FaultRecord
 from poscon.shared import atomic
 from poscon.shared.errors import RunError
 from poscon.shared.model.fault_realization import FaultRealization
@@ -51,9 +51,7 @@ class BlockSink(Protocol):
     contiguous across calls; arrays may be views, the sink copies what it keeps."""
 
     def log_block(self, first: int, sigma: Sequence[int] | np.ndarray, x0: np.ndarray,
-                  rows: Mapping[int, np.ndarray]) -> None: ...
-
-    def mark_link(self, k: int, src: int, dst: int, state: str) -> None: ...
+                  rows: Mapping[int, np.ndarray], faults: BlockFaults | None = None) -> None: ...
 
 
 class _Chunks:
@@ -153,9 +151,8 @@ class Recorder:
         self.sc, self.T, self.sink = sc, T, sink
         self.faults = None if faults is None else faults.arrays()
         """The run's fault realization in record form (cut to the steps recorded when written)."""
-        self.changes = link_changes(faults) if faults is not None and sink is not None else np.zeros((0, 4), int)
-        """(M, 4) [k, j, i, dropped] link state changes for the sink, by step; ``marked`` of them sent."""
-        self.marked = 0
+        self.fault_record = None if self.faults is None else FaultRecord(self.faults)
+        """The same, cut per block for the sink."""
         self.shapes = Shapes.of(sc)
         self.sigma = _Chunks((), np.int64)
         self.x0 = _Chunks((self.shapes.n0,), np.float64)
@@ -193,22 +190,14 @@ class Recorder:
             stop = min(upto + 1, (first // CHUNK + 1) * CHUNK)
             if self.sink is not None:
                 try:
-                    self._mark_links(stop)
+                    # the fault rows only under a plan: a run without one calls as it always did
+                    extra = {} if self.fault_record is None else {"faults": self.fault_record.block(first, stop)}
                     self.sink.log_block(first, self.sigma.view(first, stop), self.x0.view(first, stop),
-                                        {fid: c.view(first, stop) for fid, c in self.rows.items()})
+                                        {fid: c.view(first, stop) for fid, c in self.rows.items()}, **extra)
                 except Exception as e:  # noqa: BLE001 -- the run goes on; the error is reported at the end
                     self.sink_error = f"the Rerun sink failed at step {first}: {type(e).__name__}: {e}"
                     self.sink = None
             self.fed = stop - 1
-
-    def _mark_links(self, stop: int) -> None:
-        """Link state changes of the steps before ``stop``, ahead of their block (the sink draws
-        a block's graph with the marks it holds)."""
-        ch = self.changes
-        end = self.marked + int(np.searchsorted(ch[self.marked:, 0], stop))
-        for k, j, i, dropped in ch[self.marked:end].tolist():
-            self.sink.mark_link(k, j, i, "dropped" if dropped else "ok")
-        self.marked = end
 
     def trajectory(self, K: int) -> Trajectory:
         """The Trajectory of steps 0 .. K (K >= 0, all complete), with the fault record of steps < K."""

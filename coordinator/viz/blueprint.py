@@ -14,8 +14,9 @@ Entity paths mirror the system (timeline ``step``, one row per step k = 0..T)::
     followers/<i>/u                u_i(k), k < T
     followers/<i>/eta              eta_i(k) (output feedback only)
     graph                          GraphNodes (static) + GraphEdges of G_sigma(k), logged when it changes
-    graph/dropped                  the arcs of G_sigma(k) marked dropped (``RerunSink.mark_link``)
-    events                         TextLog: graph switches, negative entries, dropped links
+    graph/dropped                  GraphNodes over the graph: a red ✕ beside each arc of G_sigma(k) not
+                                   used at step k (node id "j→i"), and "i absent" over an absent follower
+    events                         TextLog: graph switches, negative entries, fault events
     run/info                       static TextDocument: scenario, N, mu, controller, check results
 
 This module imports no rerun at import time: ``EntityPaths`` is plain data, and only
@@ -46,6 +47,9 @@ LEADER_COLOR = (255, 190, 40)
 """Amber: readable on the dark and the light theme."""
 NEGATIVE_COLOR = (214, 39, 40)
 DROPPED_COLOR = (214, 39, 40)
+"""The ✕ beside an unused arc in ``graph/dropped``."""
+ABSENT_COLOR = (90, 90, 90)
+"""Grey disc over an absent (crashed) follower's node in ``graph/dropped``."""
 
 
 def follower_color(index: int) -> tuple[int, int, int]:
@@ -57,6 +61,8 @@ def follower_color(index: int) -> tuple[int, int, int]:
 class FollowerPaths:
     """Entity paths of one follower."""
 
+    root: str
+    """followers/<i>: a Clear here (recursive) breaks all its lines where its absence starts."""
     x: str
     w: str
     y: str
@@ -86,7 +92,7 @@ class EntityPaths:
     def for_ids(ids: tuple[int, ...]) -> "EntityPaths":
         def fp(i: int) -> FollowerPaths:
             b = f"followers/{i}"
-            return FollowerPaths(x=f"{b}/x", w=f"{b}/w", y=f"{b}/y", e=f"{b}/e",
+            return FollowerPaths(root=b, x=f"{b}/x", w=f"{b}/w", y=f"{b}/y", e=f"{b}/e",
                                  observer_error=f"{b}/observer_error", min_x=f"{b}/min_x",
                                  negative=f"{b}/negative", u=f"{b}/u", eta=f"{b}/eta")
 
@@ -107,6 +113,22 @@ def node_positions(ids: tuple[int, ...], radius: float = 120.0) -> dict[str, tup
         a = math.pi / 2 - 2 * math.pi * j / len(ids)
         pos[str(i)] = (radius * math.cos(a), -radius * math.sin(a))
     return pos
+
+
+def marker_position(pos: dict[str, tuple[float, float]], src: str, dst: str,
+                    offset: float = 14.0) -> tuple[float, float]:
+    """Where ``graph/dropped`` marks the unused arc src -> dst: beside the middle of the line
+    between the two nodes, on the right of the direction of travel, so that an arc and its
+    reverse get a mark each and neither covers a live arrow drawn straight between them."""
+    (x0, y0), (x1, y1) = pos[src], pos[dst]
+    dx, dy = x1 - x0, y1 - y0
+    norm = math.hypot(dx, dy) or 1.0
+    return ((x0 + x1) / 2 - dy / norm * offset, (y0 + y1) / 2 + dx / norm * offset)
+
+
+def dropped_id(src: int, dst: int) -> str:
+    """Node id of the mark of the unused arc src -> dst in ``graph/dropped``: "2→3"."""
+    return f"{src}→{dst}"
 
 
 def build_blueprint(sc: "Scenario", paths: EntityPaths) -> Any:

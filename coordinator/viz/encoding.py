@@ -9,7 +9,9 @@ per entity, all of a block sent with one ``rr.send_chunks``:
   (``record.derived``: the numbers the run summary and the figures show), u and eta;
 - at steps with an entry of x, w or eta below -POSITIVITY_TOL: a marker and an event line;
 - the graph (the arcs of ``scenario.graphs[sigma]`` plus the leader arcs 0 -> i) at step 0 and
-  whenever sigma or a link's state (``mark_link``) changes, the dropped arcs in ``graph/dropped``.
+  at every step where sigma or the set of unused links changes (one row per step, however many
+  links changed), the unused arcs in ``graph/dropped`` (``faults.py``: the block's fault record,
+  ``mark_link``), fault events in ``events``, and no rows of an absent follower.
 
 Importing this module imports numpy only; rerun is imported when a block is sent.
 """
@@ -21,8 +23,11 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
-from poscon.coordinator.viz.blueprint import (DROPPED_COLOR, LEADER, LEADER_COLOR, NEGATIVE_COLOR, TIMELINE,
-                                              EntityPaths, follower_color, node_positions)
+from poscon.coordinator.viz.blueprint import (ABSENT_COLOR, DROPPED_COLOR, LEADER, LEADER_COLOR, NEGATIVE_COLOR,
+                                              TIMELINE, EntityPaths, dropped_id, follower_color, marker_position,
+                                              node_positions)
+from poscon.coordinator.viz.columns import edge_column, node_columns, scalar_column
+from poscon.coordinator.viz.faults import NO_GRAPH, BlockFaults, FaultSteps, FaultTracker, Link
 from poscon.coordinator.viz.report import info_markdown
 from poscon.shared.record import derived
 from poscon.shared.record.derived import POSITIVITY_TOL
@@ -32,8 +37,8 @@ if TYPE_CHECKING:
     from poscon.shared.model.gains import Design
     from poscon.shared.model.scenario import Scenario
 
-NO_GRAPH = -1
-"""sigma of the final step T in ``log_block``: no graph is used there (nor drawn)."""
+__all__ = ["NO_GRAPH", "LINK_STATES", "Block", "RunView", "Encoder", "scalar_column", "negative_text"]
+
 LINK_STATES = ("ok", "dropped")
 MAX_EVENT_LINES = 1000
 """Negative-entry text lines per output; beyond this only the markers continue."""
@@ -47,7 +52,7 @@ Warn = Callable[[str, str], None]
 class Block:
     """Steps first .. first+n-1 (at most ``cap``): written by the sink, then read-only."""
 
-    __slots__ = ("first", "n", "sigma", "x0", "rows", "links")
+    __slots__ = ("first", "n", "sigma", "x0", "rows", "links", "faults", "notes")
 
     def __init__(self, cap: int, shapes: Shapes) -> None:
         self.first = 0
@@ -58,6 +63,18 @@ class Block:
         self.rows = {fid: np.empty((cap, shapes.row_width(fid)), dtype=np.float64) for fid in shapes.followers}
         self.links: list[tuple[int, int, int, str]] = []
         """(k, src, dst, state) from ``mark_link``, in call order."""
+        self.faults: list[BlockFaults] = []
+        """The fault record of the block's steps, as the ``log_block`` calls gave it."""
+        self.notes: list[tuple[int, str, str]] = []
+        """(k, kind, text) from ``fault_event``, in call order."""
+
+    def fault_record(self) -> BlockFaults | None:
+        """The block's fault rows in one ``BlockFaults`` (None: there are none)."""
+        if not self.faults:
+            return None
+        if len(self.faults) == 1:
+            return self.faults[0]
+        return BlockFaults(*(np.concatenate(parts) for parts in zip(*self.faults)))
 
     @property
     def k(self) -> np.ndarray:
@@ -86,46 +103,6 @@ class RunView:
             graph_names=tuple(g.name for g in sc.graphs), info_markdown=info_markdown(sc, design, meta))
 
 
-def scalar_column(values: np.ndarray) -> Any:
-    """(n, d) values as a ``Scalars`` column of n rows of d entries: the column
-    ``rr.Scalars.columns(scalars=values)`` builds (a test checks they are equal), without the
-    archetype's per-call validation, which costs more than the data at a run's block sizes."""
-    import rerun as rr
-
-    n, d = values.shape
-    flat = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat),
-                              offsets=np.arange(0, n * d + 1, d, dtype=np.int32))
-
-
-class EdgeColumns:
-    """Graph rows as a ``GraphEdges`` column: the column ``rr.GraphEdges.columns(edges=...)
-    .partition(...)`` builds (a test checks they are equal), with each distinct row converted
-    once: a run shows the same few graphs over and over."""
-
-    MAX_CACHED = 64
-    """Distinct rows kept: a run shows a few graphs, but every new set of dropped links makes a new
-    row, and the cache must not grow with a long run's faults."""
-
-    def __init__(self) -> None:
-        self._arrays: dict[tuple[tuple[str, str], ...], Any] = {}
-
-    def column(self, rows: Sequence[tuple[tuple[str, str], ...]]) -> Any:
-        import pyarrow as pa
-        import rerun as rr
-
-        arrays = []
-        for row in rows:
-            a = self._arrays.get(row)
-            if a is None:
-                if len(self._arrays) >= self.MAX_CACHED:
-                    self._arrays.clear()
-                a = self._arrays[row] = rr.components.GraphEdgeBatch(list(row)).as_arrow_array()
-            arrays.append(a)
-        batch = rr.components.GraphEdgeBatch(pa.concat_arrays(arrays))
-        return rr.ComponentColumn(rr.GraphEdges.descriptor_edges(), batch, lengths=[len(r) for r in rows])
-
-
 def negative_text(k: int, fid: int, parts: Sequence[tuple[str, np.ndarray]], r: int) -> str:
     """The event line of row r: which entries of x, w, eta are negative, the first few by value."""
     bad = []
@@ -146,23 +123,27 @@ class Encoder:
     def __init__(self, view: RunView, warn: Warn) -> None:
         self.view = view
         self._warn = warn
-        self._edges = EdgeColumns()
+        self._faults = FaultTracker(view.arcs)
+        self._names = [tuple((str(a), str(c)) for a, c in arcs) for arcs in view.arcs]
         self._sigma_last: int | None = None
         """sigma of the last step received (for change detection across blocks)."""
-        self._sigma_shown: int | None = None
-        """sigma of the graph last drawn (link events redraw it)."""
-        self._dropped: set[tuple[int, int]] = set()
+        self._shown: tuple[int, tuple[Link, ...], frozenset[int]] | None = None
+        """(sigma, unused arcs, absent followers) of the graph row last drawn."""
+        self._state: tuple[frozenset[Link], frozenset[int]] = (frozenset(), frozenset())
+        """(links not used, absent followers) as of the last step received."""
         self._had_dropped = False
         self._negative_lines = 0
 
     def restart(self) -> None:
         """The output attached late: draw the current graph at the first step it receives."""
         self._sigma_last = None
+        self._shown = None
 
     def skip(self, b: Block) -> None:
-        """A block the output does not receive: keep its link states for the blocks that follow."""
-        for (_, src, dst, state) in b.links:
-            (self._dropped.add if state == "dropped" else self._dropped.discard)((src, dst))
+        """A block the output does not receive: keep its fault state for the blocks that follow."""
+        fs = self._faults.block(b.first, b.sigma[:b.n], b.fault_record(), b.links)
+        if fs.changes:
+            self._state = fs.changes[-1][1:]
 
     def send_static(self, rec: Any) -> None:
         """run/info, the series' names and colours, the graph's nodes."""
@@ -197,8 +178,7 @@ class Encoder:
             colors=[LEADER_COLOR] + [follower_color(j) for j in range(sc.N)],
             positions=[pos[n] for n in ids], radii=[10.0] * len(ids)), static=True)
         rec.log(p.graph, rr.GraphEdges.from_fields(graph_type="directed"), static=True)
-        rec.log(p.dropped, rr.GraphEdges.from_fields(graph_type="directed"), static=True)
-        rec.log(p.dropped, rr.GraphNodes.from_fields(show_labels=False), static=True)
+        rec.log(p.dropped, rr.GraphNodes.from_fields(show_labels=True), static=True)
 
     def send_block(self, rec: Any, b: Block) -> None:
         """Every entity of one block, in one ``rr.send_chunks`` call."""
@@ -206,15 +186,22 @@ class Encoder:
 
         chunks: list[Any] = []
         events: list[tuple[int, str, str, bool]] = []  # (k, level, text, is a negative-entry line)
+        fs = self._faults.block(b.first, b.sigma[:b.n], b.fault_record(), b.links)
         if b.n:
-            self._scalars(b, chunks, events)
-        self._graph_changes(b, chunks, events)
+            self._scalars(b, fs, chunks, events)
+        self._graph_changes(b, fs, chunks, events)
+        events += [(k, level, text, False) for k, level, text in fs.events]
+        for k, kind, text in b.notes:
+            line = self._faults.line(k, kind, f"step {k}: {text}")
+            if line is not None:
+                events.append((*line, False))
         if events:
             self._events(events, chunks)
         if chunks:
             rr.send_chunks(chunks, recording=rec)
 
-    def _scalars(self, b: Block, chunks: list[Any], events: list[tuple[int, str, str, bool]]) -> None:
+    def _scalars(self, b: Block, fs: FaultSteps, chunks: list[Any],
+                 events: list[tuple[int, str, str, bool]]) -> None:
         import rerun as rr
         from rerun.chunk import Chunk
 
@@ -225,17 +212,9 @@ class Encoder:
         def add(path: str, values: np.ndarray, rows: np.ndarray | None = None) -> None:
             if rows is None:
                 chunks.append(Chunk.from_columns(path, every_step, [scalar_column(values)]))
-            else:
+            elif rows.size:
                 chunks.append(Chunk.from_columns(path, [rr.TimeColumn(TIMELINE, sequence=k[rows])],
                                                  [scalar_column(values[rows])]))
-
-        def add_finite(path: str, values: np.ndarray) -> None:
-            """u has no value at step T (NaN in the record): only the steps with values."""
-            ok = np.isfinite(values).all(axis=1)
-            if ok.all():
-                add(path, values)
-            elif ok.any():
-                add(path, values, np.flatnonzero(ok))
 
         x0 = b.x0[:n]
         y0 = derived.leader_output(v.C0, x0)
@@ -243,29 +222,33 @@ class Encoder:
         add(p.y0, y0)
         for fid in v.sc.ids:
             fp = p.followers[fid]
+            hidden = fs.hidden.get(fid)
+            # an absent follower's held rows are not logged: its lines break there (a Clear below)
+            shown = None if hidden is None else np.flatnonzero(~hidden)
             w, x, eta, y, u = v.shapes.split(fid, b.rows[fid][:n])
-            add(fp.x, x)
-            add(fp.w, w)
-            add(fp.y, y)
-            add(fp.e, derived.tracking_error(y, y0))
-            add(fp.observer_error, derived.observer_error(x0, w)[:, None])
-            add(fp.min_x, derived.min_entry(x)[:, None])
-            add_finite(fp.u, u)
+            for path, values in ((fp.x, x), (fp.w, w), (fp.y, y), (fp.e, derived.tracking_error(y, y0)),
+                                 (fp.observer_error, derived.observer_error(x0, w)[:, None]),
+                                 (fp.min_x, derived.min_entry(x)[:, None])):
+                add(path, values, shown)
+            add(fp.u, u, _finite_rows(u, hidden))  # u has no value at step T (NaN in the record)
             parts = [("x", x), ("w", w)]
             if eta is not None:
-                add_finite(fp.eta, eta)
+                add(fp.eta, eta, _finite_rows(eta, hidden))
                 parts.append(("η", np.where(np.isfinite(eta), eta, 0.0)))
             lows = derived.min_entry(np.concatenate([a for _, a in parts], axis=1))
-            neg = np.flatnonzero(lows < -POSITIVITY_TOL)
+            neg = np.flatnonzero((lows < -POSITIVITY_TOL) if hidden is None else (lows < -POSITIVITY_TOL) & ~hidden)
             if neg.size:
                 add(fp.negative, lows[:, None], neg)
                 for r in neg:
                     events.append((int(k[r]), "WARN", negative_text(int(k[r]), fid, parts, r), True))
+        for fid, steps in fs.clears.items():
+            chunks.append(Chunk.from_columns(p.followers[fid].root, [rr.TimeColumn(TIMELINE, sequence=steps)],
+                                             rr.Clear.columns(is_recursive=[True] * len(steps))))
 
-    def _graph_changes(self, b: Block, chunks: list[Any], events: list[tuple[int, str, str, bool]]) -> None:
-        """The edges at every step where sigma or a link state changes (in step order)."""
+    def _graph_changes(self, b: Block, fs: FaultSteps, chunks: list[Any],
+                       events: list[tuple[int, str, str, bool]]) -> None:
+        """A graph row at every step where sigma, the unused links or the absent followers change."""
         v = self.view
-        changes: list[tuple[int, int, Any]] = []  # (k, order, payload); order 0 = sigma, 1 = link
         sg, ks = b.sigma[:b.n], b.k
         valid = sg != NO_GRAPH
         bad = valid & ((sg < 0) | (sg >= len(v.arcs)))
@@ -274,68 +257,61 @@ class Encoder:
                                 f"of the scenario's {len(v.arcs)} graphs; such steps are not drawn")
             valid &= ~bad
         vs, vk = sg[valid], ks[valid]
+        switches: list[int] = []
         if vs.size:
             prev = np.empty_like(vs)
             prev[0] = -2 if self._sigma_last is None else self._sigma_last
             prev[1:] = vs[:-1]
-            for r in np.flatnonzero(vs != prev):
-                changes.append((int(vk[r]), 0, int(vs[r])))
+            switches = vk[vs != prev].tolist()
             self._sigma_last = int(vs[-1])
-        for (kk, src, dst, state) in b.links:
-            changes.append((kk, 1, (src, dst, state)))
-        if not changes:
+        if not switches and not fs.changes:
             return
-        changes.sort(key=lambda c: (c[0], c[1]))
+        changes = {k: (lost, absent) for k, lost, absent in fs.changes}
+        switched = set(switches)
         steps: list[int] = []
-        live: list[tuple[tuple[str, str], ...]] = []
-        gone: list[tuple[tuple[str, str], ...]] = []
-        cur = self._sigma_shown
-        for kk, kind, payload in changes:
-            if kind == 0:
-                cur = payload
+        rows: list[tuple[int, tuple[Link, ...], frozenset[int]]] = []
+        for kk in sorted(switched | changes.keys()):
+            cur = int(sg[kk - b.first])
+            if kk in switched:
                 events.append((kk, "INFO", f"step {kk}: graph {v.graph_names[cur]} (σ = {cur})", False))
-            else:
-                src, dst, state = payload
-                (self._dropped.add if state == "dropped" else self._dropped.discard)((src, dst))
-                events.append((kk, "WARN" if state == "dropped" else "INFO",
-                               f"step {kk}: link {src} → {dst} {state}", False))
-            if cur is None:
-                continue
-            arcs = v.arcs[cur]
-            row_live = tuple((str(a), str(c)) for a, c in arcs if (a, c) not in self._dropped)
-            row_gone = tuple((str(a), str(c)) for a, c in arcs if (a, c) in self._dropped)
-            if steps and steps[-1] == kk:  # several changes at one step: the last state counts
-                live[-1], gone[-1] = row_live, row_gone
-            else:
+            self._state = changes.get(kk, self._state)
+            lost, absent = self._state
+            gone = tuple(a for a in v.arcs[cur] if a in lost or a[0] in absent or a[1] in absent)
+            key = (cur, gone, absent)
+            if key != self._shown:
+                self._shown = key
                 steps.append(kk)
-                live.append(row_live)
-                gone.append(row_gone)
-        self._sigma_shown = cur
+                rows.append(key)
         if steps:
-            self._graph_rows(steps, live, gone, chunks)
+            self._graph_rows(steps, rows, chunks)
 
-    def _graph_rows(self, steps: list[int], live: list[tuple[tuple[str, str], ...]],
-                    gone: list[tuple[tuple[str, str], ...]], chunks: list[Any]) -> None:
+    def _graph_rows(self, steps: list[int], rows: list[tuple[int, tuple[Link, ...], frozenset[int]]],
+                    chunks: list[Any]) -> None:
         import rerun as rr
         from rerun.chunk import Chunk
 
         p = self.view.paths
         idx = [rr.TimeColumn(TIMELINE, sequence=steps)]
-        chunks.append(Chunk.from_columns(p.graph, idx, [self._edges.column(live)]))
-        # graph/dropped: the dropped arcs and, drawn over the graph's nodes, their red endpoints;
-        # once a link has dropped, every later graph row gets its dropped row (empty or not)
-        if not (self._dropped or any(gone) or self._had_dropped):
+        live = [tuple(nm for a, nm in zip(self.view.arcs[cur], self._names[cur]) if a not in gone)
+                for cur, gone, _ in rows]
+        chunks.append(Chunk.from_columns(p.graph, idx, [edge_column(live)]))
+        # graph/dropped: a red ✕ beside each unused arc and a grey "i absent" over an absent
+        # follower (whose arcs need no mark), drawn over the graph; once anything was unused, every
+        # later graph row gets its overlay row (empty or not), so that the overlay clears when the
+        # links return
+        start = 0 if self._had_dropped else next((r for r, (_, gone, absent) in enumerate(rows) if gone or absent),
+                                                 len(rows))
+        if start == len(rows):
             return
         self._had_dropped = True
         pos = node_positions(self.view.sc.ids)
-        nodes = [sorted({nd for e in es for nd in e}) for es in gone]
-        flat_nodes = [nd for ns in nodes for nd in ns]
-        chunks.append(Chunk.from_columns(p.dropped, idx, [
-            *rr.GraphEdges.columns(edges=[e for es in gone for e in es]).partition([len(es) for es in gone]),
-            *rr.GraphNodes.columns(node_ids=flat_nodes, positions=[pos[nd] for nd in flat_nodes],
-                                   colors=[DROPPED_COLOR] * len(flat_nodes), radii=[5.0] * len(flat_nodes),
-                                   ).partition([len(ns) for ns in nodes]),
-        ]))
+        nodes = []
+        for _, gone, absent in rows[start:]:
+            marks = [(dropped_id(a, c), "✕", marker_position(pos, str(a), str(c)), DROPPED_COLOR, 4.0)
+                     for a, c in gone if a not in absent and c not in absent]
+            nodes.append(marks + [(str(i), f"{i} absent", pos[str(i)], ABSENT_COLOR, 5.0) for i in sorted(absent)])
+        chunks.append(Chunk.from_columns(p.dropped, [rr.TimeColumn(TIMELINE, sequence=steps[start:])],
+                                         node_columns(nodes)))
 
     def _events(self, events: list[tuple[int, str, str, bool]], chunks: list[Any]) -> None:
         import rerun as rr
@@ -356,3 +332,11 @@ class Encoder:
             chunks.append(Chunk.from_columns(
                 self.view.paths.events, [rr.TimeColumn(TIMELINE, sequence=[e[0] for e in keep])],
                 rr.TextLog.columns(text=[e[2] for e in keep], level=[e[1] for e in keep])))
+
+
+def _finite_rows(values: np.ndarray, hidden: np.ndarray | None) -> np.ndarray | None:
+    """Rows with values (u and eta have none at step T) and not hidden; None: every row."""
+    ok = np.isfinite(values).all(axis=1)
+    if hidden is not None:
+        ok &= ~hidden
+    return None if ok.all() else np.flatnonzero(ok)

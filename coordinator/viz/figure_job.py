@@ -1,18 +1,19 @@
 """The figures of a run drawn by a helper process that loads matplotlib while the run computes.
 
-Loading matplotlib and preparing six empty figures cost about as much CPU as the simulation of
-``poscon simulate paper --steps 10000``, and a command knows at its start whether it will draw
-them. :class:`FigureJob` therefore starts one helper first: it imports matplotlib, draws a
-throw-away figure (fonts, glyph caches), makes the blank figures (``figures.blank_figure``) and
-blocks reading its request. ``write`` sends it the trajectory (pickled over the helper's stdin;
-both ends are this program); the helper then forks (POSIX, two or more cores) so that two
-processes draw half of the figures each, and answers with the names it drew.
+Loading matplotlib and preparing six empty figures take about as long as a short simulation, and
+a command knows at its start whether it will draw them. :class:`FigureJob` therefore starts one
+helper first: it imports matplotlib, draws a throw-away figure (fonts, glyph caches), makes the
+blank figures (``figures.blank_figure``) and blocks reading its request. ``write`` sends it the
+trajectory (pickled over the helper's stdin; both ends are this program); the helper then forks
+(POSIX, two or more cores) so that two processes draw half of the figures each, and answers with
+the names it drew.
 
 The helper never outlives the command: ``close`` (also ``with``) kills it if still running, it
-reads end-of-file and exits when its parent dies, and it ignores Ctrl-C (the parent handles it and
-closes the job). If the helper fails in any way (it could not start, import or draw), the figures
-it did not draw are drawn in this process by :func:`figures.write_figures`, so what the user gets,
-files or error, is what drawing in-process gives.
+reads end-of-file and exits when its parent dies, and it ignores Ctrl-C (the parent handles it
+and closes the job). On a single core, or when the machine is already busy, no helper is started
+and the figures are drawn in-process. If the helper fails in any way (it could not start, import
+or draw), the figures it did not draw are drawn in this process by :func:`figures.write_figures`,
+so what the user gets, files or error, is what drawing in-process gives.
 """
 
 from __future__ import annotations
@@ -34,12 +35,26 @@ SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM
 draws, it needs no BLAS threads)."""
 
 
+def helper_pays() -> bool:
+    """True when another core is likely idle: two or more cores and a 1-minute load average below
+    their number. On a busier machine the helper would only compete with the command for CPU
+    (and it costs an interpreter and a numpy import more than drawing in-process)."""
+    cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return cores > 1
+    return cores > 1 and load < cores
+
+
 class FigureJob:
     """A helper process for ``write_figures``; see the module docstring."""
 
-    def __init__(self, helper: bool = True) -> None:
+    def __init__(self, helper: bool | None = None) -> None:
+        """``helper``: start the helper (True), draw in-process (False), or decide (None): a
+        helper only pays when a core is free, see :func:`helper_pays`."""
         self._proc: subprocess.Popen | None = None
-        if helper:
+        if helper if helper is not None else helper_pays():
             try:
                 self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
                                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,

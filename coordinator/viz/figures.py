@@ -8,13 +8,13 @@ outputs.png         y0(k) and every y_i(k)
 min_state.png       min_r x_i,r(k) per follower: positivity at a glance
 Negative state entries are marked with red crosses and the region below zero is shaded.
 
-Long series are drawn through :func:`envelope`: per pixel column of the figure, the smallest and
-the largest sample it covers, in time order. A line through those points covers exactly the pixels
-the full line would (each column spans its samples' range, and consecutive columns join), so a
-single-step spike still shows, on linear and log axes alike (log is monotone: the extremes are the
-same samples). Negative-entry crosses are drawn one per pixel column and component that holds a
-negative entry, at that column's most negative sample: every column with a negative entry is
-marked; the count in the title is over all entries.
+Long series are drawn through :func:`envelope`: per pixel column of the axes, the smallest and
+the largest sample it covers, in time order. A line through those points spans, in every pixel
+column, the same range as the full line (each column reaches its samples' extremes, and
+consecutive columns join), so a single-step spike still shows, on linear and log axes alike (log
+is monotone: the extremes are the same samples). Negative-entry crosses are drawn one per pixel
+column and component that holds a negative entry, at that column's most negative sample: every
+column with a negative entry is marked; the count in the title is over all entries.
 
 matplotlib is imported only when a figure is made (``make_figures``), without pyplot: figures are
 plain ``matplotlib.figure.Figure`` objects on an Agg canvas, never registered with a GUI.
@@ -39,14 +39,14 @@ if TYPE_CHECKING:
 FIGSIZE = (7.0, 4.0)
 """Inches."""
 DPI = 110
-WIDTH_PX = int(FIGSIZE[0] * DPI)
-"""The figures' pixel width: the number of envelope columns (the axes are narrower, so a column
-never covers more than one pixel)."""
-# Fixed margins instead of tight_layout (which draws every figure twice): room for the tick
-# labels, the axis labels and a one-line title at this size and font.
-_MARGINS = {"left": 0.11, "right": 0.975, "bottom": 0.12, "top": 0.92}
+# Fixed margins instead of tight_layout (which draws every figure once more to measure it): room
+# for the tick labels, the axis labels and a one-line title at this size.
+_MARGINS = {"left": 0.115, "right": 0.975, "bottom": 0.12, "top": 0.92}
+WIDTH_PX = round((_MARGINS["right"] - _MARGINS["left"]) * FIGSIZE[0] * DPI)
+"""The axes' width in pixels: the number of envelope columns (the data span a little less, inside
+the axes' margins, so a column never covers more than one pixel)."""
 _PNG_COMPRESSION = 1
-"""zlib level of the PNGs (Pillow's default 6 takes several times longer for files ~1.3x smaller)."""
+"""zlib level of the PNGs: Pillow's default (6) compresses much slower for files only a little smaller."""
 _LOG_Y = {"observer_error"}
 _TICKS = 10
 NAMES = ("observer_error", "observer_state", "tracking_error", "plant_state", "outputs", "min_state")
@@ -245,7 +245,11 @@ def make_figures(traj: Trajectory, title: str = "", focus: int | None = None, na
 
 
 def save_figure(fig: "Figure", path: Path) -> None:
-    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": _PNG_COMPRESSION})
+    """Write ``fig`` as a PNG atomically (a reader never sees half a figure)."""
+    from poscon.shared.atomic import atomic_target
+
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=DPI, pil_kwargs={"compress_level": _PNG_COMPRESSION})
 
 
 def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None,

@@ -1,8 +1,8 @@
 """``poscon replay RUN_DIR``: stream a recorded run into Rerun with the live layout.
 
 Reads the run directory (``scenario.toml``, ``design.json``, ``trajectory.npz``: any run of
-``poscon run`` or ``poscon simulate``) and feeds every step to the same ``RerunSink`` the clock
-uses, so a replay shows exactly what a live viewer saw. ``--rate HZ`` paces the steps in real time
+``poscon run`` or ``poscon simulate``) and feeds every step, with its fault record under a plan,
+to the same ``RerunSink`` the clock uses, so a replay shows exactly what a live viewer saw. ``--rate HZ`` paces the steps in real time
 (default: as fast as possible). With no ``--rerun`` flag it streams to a viewer on this machine
 (``--rerun connect``: start ``rerun`` first); ``--rerun save`` writes ``RUN_DIR/replay.rrd``;
 ``--rerun serve-web`` keeps serving after the last step until Ctrl-C.
@@ -21,6 +21,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from poscon.coordinator.viz.encoding import NO_GRAPH
+from poscon.coordinator.viz.faults import FaultRecord
 from poscon.shared.errors import ScenarioError
 from poscon.shared.record.rows import NO_INPUT, Shapes
 from poscon.shared.record.trajectory import Trajectory
@@ -53,6 +54,8 @@ class RecordRows(NamedTuple):
     """(T+1, n0)."""
     rows: dict[int, np.ndarray]
     """follower id -> (T+1, width) in the ``record.rows`` layout; u of step T is NaN."""
+    faults: FaultRecord | None = None
+    """The run's fault record (None: the run had no plan), cut per call as a recorder does."""
 
 
 def record_rows(traj: Trajectory, shapes: Shapes) -> RecordRows:
@@ -75,13 +78,15 @@ def record_rows(traj: Trajectory, shapes: Shapes) -> RecordRows:
             raise ScenarioError("trajectory.npz", f"follower {fid}: rows of shape {rows[fid].shape} do not fit "
                                                   f"the scenario, which needs {(T + 1, shapes.row_width(fid))}")
     sigma = np.append(np.asarray(traj.sigma, dtype=np.int64)[:T], NO_GRAPH)
-    return RecordRows(sigma=sigma, x0=np.asarray(traj.x0, dtype=np.float64), rows=rows)
+    return RecordRows(sigma=sigma, x0=np.asarray(traj.x0, dtype=np.float64), rows=rows,
+                      faults=None if traj.faults is None else FaultRecord(traj.faults))
 
 
 def replay(sink: Any, rec: RecordRows, rate: float | None = None) -> int:
-    """Feed every step to ``sink.log_block``: one step per call paced at ``rate`` steps/s if
-    given, else batches as fast as the sink's outputs take them. Unlike a run, a replay may wait
-    for its outputs, so that none drops a block. Returns the number of steps, T + 1."""
+    """Feed every step to ``sink.log_block``, with the fault record of its steps (as the recorder
+    of a live run does): one step per call paced at ``rate`` steps/s if given, else batches as fast
+    as the sink's outputs take them. Unlike a run, a replay may wait for its outputs, so that none
+    drops a block. Returns the number of steps, T + 1."""
     n = len(rec.sigma)
     batch = 1 if rate else min(REPLAY_BATCH, sink.opts.block_steps)
     # a call of <= block_steps steps hands off at most one full block, and the ticker at most one
@@ -97,7 +102,8 @@ def replay(sink: Any, rec: RecordRows, rate: float | None = None) -> int:
         while sink.backlog() > room:
             pause.wait(WAIT_POLL)
         b = min(n, a + batch)
-        sink.log_block(a, rec.sigma[a:b], rec.x0[a:b], {fid: r[a:b] for fid, r in rec.rows.items()})
+        sink.log_block(a, rec.sigma[a:b], rec.x0[a:b], {fid: r[a:b] for fid, r in rec.rows.items()},
+                       None if rec.faults is None else rec.faults.block(a, b))
     return n
 
 

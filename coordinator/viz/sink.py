@@ -1,7 +1,8 @@
 """Live Rerun view of a run, and its ``run.rrd``: ``RerunSink``, the one object a run talks to.
 
 The recorder (or ``poscon replay``) calls ``log_block`` with every batch of newly completed steps,
-in the ``record.rows`` layout. That call only copies the rows into a preallocated ``Block``. A
+in the ``record.rows`` layout, and under a fault plan the fault record of those steps
+(``faults.BlockFaults``). That call only copies the rows into a preallocated ``Block``. A
 ticker thread hands the block off every ``flush_interval`` (0.2 s for the paper example), or at
 once when it is full, to one ``Channel`` per output (the file, a viewer, a spawned viewer, a web
 server), which encodes and sends it in its own thread (``channel.py``, ``encoding.py``).
@@ -34,6 +35,7 @@ import numpy as np
 from poscon.coordinator.viz.blueprint import build_blueprint
 from poscon.coordinator.viz.channel import Channel, WarnOnce
 from poscon.coordinator.viz.encoding import LINK_STATES, Block, RunView
+from poscon.coordinator.viz.faults import FAULT_LEVELS, BlockFaults, checked
 from poscon.coordinator.viz.options import RerunOptions, auto_flush_interval
 
 if TYPE_CHECKING:
@@ -58,6 +60,7 @@ class RerunSink:
         self._lock = threading.Lock()
         self._steps = 0
         self._bad_steps = 0
+        self._bad_faults = 0
         if not opts.enabled:
             return
         try:
@@ -88,16 +91,19 @@ class RerunSink:
     # -- the hot path --------------------------------------------------------------------------
 
     def log_block(self, first: int, sigma: Sequence[int] | np.ndarray, x0: np.ndarray,
-                  rows: Mapping[int, np.ndarray]) -> None:
+                  rows: Mapping[int, np.ndarray], faults: BlockFaults | None = None) -> None:
         """Buffer steps first .. first+S-1 (microseconds): sigma (S,) their graph indices (``NO_GRAPH``
         for step T), x0 (S, n0), rows {follower id: (S, Shapes.row_width(id))} in the ``record.rows``
-        layout. The arrays are copied before this returns; a full block is handed off at once."""
+        layout, and under faults the fault record of these steps (``FaultRecord.block``: links not
+        used, delays, absences; None: none). The arrays are copied before this returns; a full block
+        is handed off at once."""
         if self._off:
             return
         S = 0
         try:
             S = len(sigma)
             self._check(S, x0, rows)
+            fv = None if faults is None else self._faults_of(faults, first, first + S)
             with self._lock:  # uncontended except when the ticker hands the block off
                 done = 0
                 while done < S:
@@ -113,6 +119,8 @@ class RerunSink:
                     b.x0[r:r + take] = x0[done:end]
                     for fid in self._fids:
                         b.rows[fid][r:r + take] = rows[fid][done:end]
+                    if fv is not None:
+                        b.faults.append(fv if take == S else checked(fv, first + done, first + end))
                     b.n = r + take
                     done = end
                     if b.n == self._cap:
@@ -122,6 +130,17 @@ class RerunSink:
             self._bad_steps += max(S, 1)
             self._warn("log_block", f"steps {first}.. not streamed ({type(e).__name__}: {e}); "
                                     "later bad steps are counted in stats()")
+
+    def _faults_of(self, faults: BlockFaults, lo: int, hi: int) -> BlockFaults | None:
+        """Copies of the fault rows of steps lo .. hi-1; a malformed record costs only the faults'
+        view of these steps (one warning), never the steps themselves."""
+        try:
+            return checked(faults, lo, hi)
+        except Exception as e:
+            self._bad_faults += hi - lo
+            self._warn("faults", f"fault record of steps {lo}.. not drawn ({type(e).__name__}: {e}); "
+                                 "later ones are counted in stats()")
+            return None
 
     def _check(self, S: int, x0: np.ndarray, rows: Mapping[int, np.ndarray]) -> None:
         """Exact shapes: numpy would broadcast a single row over S steps without a word."""
@@ -138,8 +157,10 @@ class RerunSink:
     def mark_link(self, k: int, src: int, dst: int, state: str) -> None:
         """From step k on, the arc src -> dst (0 = leader) is ``state``: "ok" or "dropped".
 
-        A dropped arc of the current graph leaves the graph's edges and is drawn in
-        ``graph/dropped`` (red endpoints) with an event line, until it is marked "ok" again.
+        At every step where it is an arc of the current graph, a dropped arc leaves the graph's
+        edges and is drawn in ``graph/dropped`` (red endpoints), with an event line where it drops
+        and where it is back, until it is marked "ok" again. For a change the block's fault record
+        does not carry (``log_block(faults=...)`` draws the record's own drops).
         """
         if self._off:
             return
@@ -153,10 +174,27 @@ class RerunSink:
         except Exception as e:
             self._warn("mark_link", f"mark_link failed: {type(e).__name__}: {e}")
 
+    def fault_event(self, k: int, kind: str, text: str) -> None:
+        """A line "step k: text" in the events log, at the level of ``kind`` (``FAULT_LEVELS``:
+        drop, restore, delay, crash, rejoin, freeze, late), for what the fault record does not
+        hold (a follower frozen for s seconds, a neighbour state that came too late and was
+        discarded, how a crash was detected). The record's own changes are drawn and logged without it."""
+        if self._off:
+            return
+        try:
+            if kind not in FAULT_LEVELS:
+                self._warn(f"fault-kind-{kind}", f"fault_event: unknown kind {kind!r} "
+                                                 f"(kinds: {', '.join(FAULT_LEVELS)}); ignored")
+                return
+            with self._lock:
+                self._block.notes.append((int(k), kind, str(text)))
+        except Exception as e:
+            self._warn("fault_event", f"fault_event failed: {type(e).__name__}: {e}")
+
     def _submit_locked(self) -> None:
         """Hand the current block to every output (in order: the lock is held)."""
         b = self._block
-        if b.n or b.links:
+        if b.n or b.links or b.notes:
             self._block = Block(self._cap, self._shapes)
             for ch in self._channels:
                 ch.offer(b)
@@ -225,11 +263,12 @@ class RerunSink:
         return out
 
     def stats(self) -> dict[str, Any]:
-        """Counters for summary.json: steps buffered, steps rejected, and per output what was sent,
-        dropped (queue full) and whether it failed."""
+        """Counters for summary.json: steps buffered, steps rejected, steps whose fault record was
+        malformed (not drawn), and per output what was sent, dropped (queue full) and whether it failed."""
         return {
             "steps": self._steps,
             "bad_steps": self._bad_steps,
+            "bad_fault_steps": self._bad_faults,
             "channels": {ch.mode: ch.stats() for ch in self._channels},
         }
 

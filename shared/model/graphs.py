@@ -114,6 +114,12 @@ class NeighbourTable:
     bounds: tuple[int, ...]
     """Where each slot ends in ``flat``."""
 
+    def split(self, gathered: np.ndarray) -> list[np.ndarray]:
+        """``gathered`` (len(flat), n0) cut into its slots (views), as ``np.split(gathered, bounds)``
+        but without its per-call overhead (the simulator does this every step)."""
+        edges = (0, *self.bounds, len(gathered))
+        return [gathered[a:b] for a, b in zip(edges[:-1], edges[1:])]
+
 
 def neighbour_table(g: Graph, order: tuple[int, ...]) -> NeighbourTable:
     """The table of ``g`` over followers in ``order`` (ids); row 0 of the gathered array is the

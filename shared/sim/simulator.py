@@ -101,7 +101,7 @@ class Stepper:
         if self.faults is None:
             t = self.tables[p]
             # np.take rather than fancy indexing: the faster row gather, on the hot path
-            slots = np.split(everyone.take(t.flat, axis=0), t.bounds)
+            slots = t.split(everyone.take(t.flat, axis=0))
         else:
             t, slots = self.faults.slots(p, k, everyone)
         wv = laws.consensus_term(self.w.take(t.perm, axis=0), slots).take(t.inverse, axis=0)
@@ -223,7 +223,7 @@ class _Faulty:
             self.ring[k % len(self.ring)] = everyone
         if not self.active[k]:
             t = self.tables[p]
-            return t, np.split(everyone.take(t.flat, axis=0), t.bounds)
+            return t, t.split(everyone.take(t.flat, axis=0))
         kt = self._table(p, k)
         t = kt.table
         gathered = everyone.take(t.flat, axis=0)
@@ -233,7 +233,7 @@ class _Faulty:
             # the sender's row of each delayed link, read d steps back
             at = kt.flat_of_link[pos]
             gathered[at] = self.ring[(k - delayed[:, 2]) % len(self.ring), t.flat[at]]
-        return t, np.split(gathered, t.bounds)
+        return t, t.split(gathered)
 
     def absent(self, k: int) -> list[tuple[int, int, int]]:
         """(group, index in group, follower axis position) of each follower absent at step k."""

@@ -1,9 +1,9 @@
 """Every linear program poscon solves goes through :func:`linprog`: scipy's HiGHS, called the way
 ``scipy.optimize.linprog`` calls it, without importing ``scipy.optimize``.
 
-Importing ``scipy.optimize`` costs about 0.3 s (its __init__ loads every optimizer, scipy.sparse,
-scipy.linalg, scipy.special, scipy.fft), more than a whole ``poscon check`` of a small scenario
-spends solving. The HiGHS binding scipy ships, ``scipy.optimize._highspy._core``, is a
+Importing ``scipy.optimize`` loads every optimizer it has, with scipy.sparse, scipy.linalg,
+scipy.special and scipy.fft: it takes longer than all the LPs of a ``poscon check`` of a small
+scenario. The HiGHS binding scipy ships, ``scipy.optimize._highspy._core``, is a
 self-contained extension module: :func:`_core` loads it by file under its own name (registered in
 ``sys.modules``, so a later ``import scipy.optimize`` reuses that very module instead of loading
 the extension a second time). :func:`_solve` then does what scipy 1.11-1.17's ``linprog(method=
@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib.machinery
 import importlib.util
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -68,22 +69,24 @@ def _load_by_file() -> Any:
 
 _core_module: Any = None
 _core_tried = False
+_core_lock = threading.Lock()
+_NEEDED = ("HighsLp", "_Highs", "HighsOptions", "HighsStatus", "HighsModelStatus", "MatrixFormat", "HighsDebugLevel",
+           "simplex_constants", "kHighsInf")
 
 
 def _core() -> Any:
     """scipy's HiGHS binding module, or None when it cannot be loaded this way."""
     global _core_module, _core_tried
-    if not _core_tried:
-        _core_tried = True
-        mod = sys.modules.get(_CORE)
-        if mod is None:
-            try:
-                mod = _load_by_file()
-            except (ImportError, OSError):
-                mod = None
-        needed = ("HighsLp", "_Highs", "HighsOptions", "HighsModelStatus", "MatrixFormat", "HighsDebugLevel",
-                  "simplex_constants", "kHighsInf")
-        _core_module = mod if mod is not None and all(hasattr(mod, a) for a in needed) else None
+    with _core_lock:
+        if not _core_tried:
+            mod = sys.modules.get(_CORE)
+            if mod is None:
+                try:
+                    mod = _load_by_file()
+                except (ImportError, OSError):
+                    mod = None
+            _core_module = mod if mod is not None and all(hasattr(mod, a) for a in _NEEDED) else None
+            _core_tried = True
     return _core_module
 
 

@@ -2,6 +2,7 @@
 
     python tests/benchmarks/bench_cli.py                 # 7 runs of each, median
     python tests/benchmarks/bench_cli.py --runs 11 --poscon /other/venv/bin/poscon   # another install
+    python tests/benchmarks/bench_cli.py --poscon "env PYTHONPATH=/tmp/old python -m poscon.coordinator.cli"
 
 Each run is a fresh process (interpreter start and imports included, as the user waits for them):
 ``poscon --help``, ``poscon check paper`` (exit 1: the published gains fail) and ``poscon simulate
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -60,10 +62,10 @@ def run_once(cmd: list[str], ok: tuple[int, ...], tmp: Path, n: int) -> tuple[fl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=7, help="runs per command (median reported)")
-    ap.add_argument("--poscon", help="the poscon executable to time (default: this environment's)")
+    ap.add_argument("--poscon", help="the poscon command line to time (default: this environment's poscon)")
     ap.add_argument("--warmup", type=int, default=1, help="untimed runs first (page cache, .pyc files)")
     a = ap.parse_args()
-    base = [a.poscon] if a.poscon else default_poscon()
+    base = shlex.split(a.poscon) if a.poscon else default_poscon()
     print(f"{' '.join(base)}; {os.cpu_count()} cores; {a.runs} runs each (median, min); CPU = process + children")
     with tempfile.TemporaryDirectory(prefix="bench-cli-") as d:
         tmp = Path(d)
