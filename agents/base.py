@@ -42,6 +42,8 @@ class AgentBase:
     n_graphs: int
     needs_sigma = True
     """Whether this agent keeps sigma(k) from the grants (the leader's laws do not use it)."""
+    link_counts: tuple[int, ...]
+    """The number of links of each graph: the width of the grants' link masks."""
     peers: frozenset[int]
     """Agents whose tokens must be seen before Ready (those we publish to or receive from)."""
 
@@ -109,15 +111,11 @@ class AgentBase:
                 self.ready_pub.put(codec.encode(Ready(run_id=self.run_id, sender=self.agent_id, pid=os.getpid())))
 
     def _on_grant(self, payload: bytes) -> None:
-        g = codec.decode_or_drop(self.drops, codec.decode_grant, payload, self.run_id, self.n_graphs)
+        g = codec.decode_or_drop(self.drops, codec.decode_grant, payload, self.run_id, self.n_graphs, self.link_counts)
         if g is None:
             return
         with self.lock:
-            try:
-                self._take_faults(g)
-            except ProtocolError as e:
-                self.drops.add(e.reason)
-                return
+            self._take_faults(g)
             self.last_heard = self.time.monotonic()
             if self.started_at is None:
                 self.started_at = self.last_heard
@@ -133,7 +131,7 @@ class AgentBase:
 
     def _take_faults(self, g: Grant) -> None:
         """Hook: file the planned faults of the grant's steps that concern this agent, before
-        anything of the grant is used; ``ProtocolError`` if they do not fit (the grant is dropped)."""
+        anything else of the grant is used."""
 
     def _forget_sigma(self, before: int) -> None:
         """Forget sigma(s) for s < before, also when a later grant repeats it: memory stays O(W)

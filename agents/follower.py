@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from poscon.agents.base import AgentBase
-from poscon.agents.links import StepLinks, links_for, own_rows
+from poscon.agents.links import StepLinks, link_counts, links_for, own_faults, own_links
 from poscon.shared.errors import ProtocolError, RunError
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.gains import FollowerGains
@@ -73,6 +73,9 @@ class FollowerAgent(AgentBase):
         self.need = tuple(tuple((j, p) for j in nb if j != keys.LEADER_ID) for p, nb in enumerate(self.nbrs))
         """Inbox entries step k needs when sigma(k) = p."""
         self.hears_leader = tuple(keys.LEADER_ID in nb for nb in self.nbrs)
+        self.own = own_links(sc.graphs, fid)
+        """Our in-links as bits of each graph's link masks (the grants' drops and delays)."""
+        self.link_counts = link_counts(sc.graphs)
         self.possible = possible_neighbours(sc, fid)
         self.outs = tuple(out_neighbours(g, fid) for g in sc.graphs)
         """Who listens to us in each graph."""
@@ -193,17 +196,17 @@ class FollowerAgent(AgentBase):
         """File the grant's drops and delays of our in-links, as ``StepLinks`` per step."""
         if not g.drops and not g.delays:
             return
-        cut, late = own_rows(g, self.agent_id)
-        if late and not self.keep:
+        faults = own_faults(g, self.own, self.sigma_floor)
+        if not self.keep and any(late for _, late in faults.values()):
             e = RunError(f"{self.name}: the clock's fault plan delays links, and this follower was started "
-                         "without --delays (it keeps no earlier states)", agent=self.name, step=min(late))
+                         "without --delays (it keeps no earlier states)", agent=self.name,
+                         step=min(k for k, (_, late) in faults.items() if late))
             self._fail(e)
             raise e  # the grant is not used: no step may run without its delays
-        nbrs, cache, first = self.nbrs, self.links_cache, g.first
-        new = {k: links_for(cache, nbrs[g.sigma[k - first]], g.sigma[k - first], k, cut.get(k, []), late.get(k, {}))
-               for k in cut.keys() | late.keys() if k >= self.sigma_floor}
-        for k, sl in new.items():  # all or nothing: step_links raised before, if a row did not fit
-            self.links_at.setdefault(k, sl)  # a repeated step keeps what the first grant said, as sigma
+        for k, (cut, late) in faults.items():
+            if k not in self.links_at:  # a repeated step keeps what the first grant said, as sigma
+                p = g.sigma[k - g.first]
+                self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, late)
 
     def _forget_sigma(self, before: int) -> None:
         for s in range(self.sigma_floor, before):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from poscon.agents.base import AgentBase
+from poscon.agents.links import link_counts
 from poscon.shared.model.graphs import possible_neighbours
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import initial_states
@@ -32,6 +33,7 @@ class LeaderAgent(AgentBase):
         self.agent_id = keys.LEADER_ID
         self.name = "leader"
         self.n_graphs = len(sc.graphs)
+        self.link_counts = link_counts(sc.graphs)
         self.A0 = np.ascontiguousarray(sc.leader.A)
         self.C0 = np.ascontiguousarray(sc.leader.C)
         x0, _ = initial_states(sc, seed)

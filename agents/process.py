@@ -15,17 +15,17 @@ import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
-from poscon.agents.base import AgentBase
-from poscon.agents.follower import FollowerAgent
-from poscon.agents.leader import LeaderAgent
+from typing import TYPE_CHECKING
+
 from poscon.shared.cli.args import add_runtime_args, runtime_options
 from poscon.shared.errors import ScenarioError
-from poscon.shared.model.gains import Design, FollowerGains, read_design
-from poscon.shared.model.faults import MAX_DELAY
-from poscon.shared.model.load import load_scenario
-from poscon.shared.model.scenario import Scenario
-from poscon.shared.transport.base import Bus
-from poscon.shared.transport.options import RuntimeOptions
+
+if TYPE_CHECKING:  # the state machines and the model load numpy: imported by the mains, so --help is instant
+    from poscon.agents.base import AgentBase
+    from poscon.shared.model.gains import FollowerGains
+    from poscon.shared.model.scenario import Scenario
+    from poscon.shared.transport.base import Bus
+    from poscon.shared.transport.options import RuntimeOptions
 
 FOLLOWER_DESCRIPTION = "One follower process of a distributed run."
 LEADER_DESCRIPTION = "The leader process of a distributed run."
@@ -40,7 +40,7 @@ def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
                        help="design.json to read the gains from (default: compute them here)")
         p.add_argument("--delays", action="store_true",
                        help="the clock's fault plan delays links: hear every graph's key of each possible "
-                            f"neighbour and keep their last {MAX_DELAY} states (implied by a scenario whose "
+                            "neighbour and keep their last states, up to the plans' maximum delay (implied by a scenario whose "
                             "[[fault]] tables delay links)")
     p.add_argument("--steps", type=int, default=None, help="T (default: the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the initial states (default: the scenario's)")
@@ -57,8 +57,10 @@ def planned_steps(sc: Scenario, steps: int | None) -> int:
 
 
 def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGains, float]:
+    from poscon.shared.model.gains import read_design
+
     if design_path is not None:
-        d: Design = read_design(design_path, sc)
+        d = read_design(design_path, sc)
     else:  # lazy: only a follower started without a design pays for the solvers
         from poscon.shared.theory.design import resolve_design
         d = resolve_design(sc)
@@ -84,6 +86,9 @@ def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions) -
 
 def follower_main(argv: Sequence[str] | None = None) -> int:
     args = agent_parser("poscon follower", True).parse_args(argv)
+    from poscon.agents.follower import FollowerAgent
+    from poscon.shared.model.load import load_scenario
+
     opts = runtime_options(args)
     sc = load_scenario(args.scenario)
     if args.id not in sc.ids:
@@ -97,6 +102,9 @@ def follower_main(argv: Sequence[str] | None = None) -> int:
 
 def leader_main(argv: Sequence[str] | None = None) -> int:
     args = agent_parser("poscon leader", False).parse_args(argv)
+    from poscon.agents.leader import LeaderAgent
+    from poscon.shared.model.load import load_scenario
+
     opts = runtime_options(args)
     sc = load_scenario(args.scenario)
     T = planned_steps(sc, args.steps)

@@ -147,7 +147,8 @@ class MemoryRun:
         self.buses = {a: self.network.bus(cut_when.get(a)) for a in (0, *sc.ids) if a not in skip}
         self.agents = [LeaderAgent(sc, self.buses[0], RID, T, seed, deadline, time=self.time)] if 0 in self.buses else []
         self.agents += [FollowerAgent(sc, design.for_follower(f.id), design.mu, f.id, self.buses[f.id], RID, T, seed,
-                                      deadline, delays=delays, time=self.time) for f in sc.followers if f.id in self.buses]
+                                      deadline, delays=delays, time=self.time)
+                        for f in sc.followers if f.id in self.buses]
         self.results: dict[int, int | BaseException] = {}
         """agent id -> the exit code its ``wait`` returned, or what it raised."""
 

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 
 import poscon
+from poscon.coordinator.cli import COMMANDS
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 HEAVY = ("numpy", "scipy", "cvxpy", "clarabel", "matplotlib", "rerun", "zenoh", "msgpack", "pandas")
-MY_COMMANDS = ("check", "design", "simulate", "generate", "montecarlo", "reproduce")
 
 
 def readme_names() -> list[str]:
@@ -74,7 +74,7 @@ def test_agent_processes_stay_light_through_poscon():
     assert not loaded & {"scipy", "cvxpy", "matplotlib", "rerun", "pandas"}
 
 
-@pytest.mark.parametrize("command", [None, *MY_COMMANDS])
+@pytest.mark.parametrize("command", [None, *COMMANDS])
 def test_help_imports_no_numerics(command):
     """``poscon [COMMAND] --help`` answers from argparse alone: nothing numeric is imported."""
     argv = ["--help"] if command is None else [command, "--help"]

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from poscon.shared.errors import ProtocolError
 from poscon.shared.wire import codec
 from poscon.shared.model.faults import MAX_DELAY
-from poscon.shared.wire.messages import (MAX_GRANT_FAULTS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState,
-                                         Ready, RecordBlock, Report, Tag)
+from poscon.shared.wire.messages import (MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState, Ready,
+                                         RecordBlock, Report, Tag)
 from poscon.shared.record.rows import Shapes
 
 SH = Shapes(n0=3, q=1, output_feedback=True, followers={1: (3, 1), 2: (2, 1), 5: (1, 2)})
@@ -118,49 +118,47 @@ def test_garbage_oversize_and_limits():
     assert reason(codec.decode_leader_block, codec.encode(bad_block), SH, RID) == "malformed"
 
 
-def test_a_grant_carries_its_steps_fault_rows_exactly():
-    g = Grant(run_id=RID, upto=40, first=20, sigma=(0, 1, 1, 0), window=16,
-              drops=((20, 0, 5), (20, 2, 1), (22, 5, 2)), delays=((21, 1, 2, 3), (23, 0, 5, MAX_DELAY)))
-    assert codec.decode_grant(codec.encode(g), RID, n_graphs=2) == g
+def test_a_grant_carries_its_steps_link_masks_exactly():
+    wide = (1 << 70) | 5  # a graph of more than 64 links
+    g = Grant(run_id=RID, upto=40, first=20, sigma=(0, 1, 1, 0), window=16, drops=(0b1010, 0, wide, 1),
+              delays=((0b101, (3, MAX_DELAY)), (0, ()), (0, ()), (0b10, (1,))))
+    assert codec.decode_grant(codec.encode(g), RID, links=(12, 80)) == g
     bare = codec.decode_grant(codec.encode(Grant(run_id=RID, upto=3, first=0, sigma=(0,), window=1)), RID, 2)
     assert bare.drops == () and bare.delays == ()
 
 
-def grant_with(drops=(), delays=(), first=10, n=4) -> bytes:
+def grant_with(drops=(), delays=(), first=10, n=2) -> bytes:
     return codec.encode(Grant(run_id=RID, upto=first + n, first=first, sigma=(0,) * n, window=8, drops=drops,
                               delays=delays))
 
 
 @pytest.mark.parametrize("first, drops, delays", [
-    (10, ((9, 1, 2),), ()),                          # a step before the grant's first
-    (10, ((14, 1, 2),), ()),                         # a step beyond its sigma
-    (10, ((11, 1, 2), (10, 1, 2)), ()),              # not sorted
-    (10, ((11, 1, 2), (11, 1, 2)), ()),              # a link twice
-    (10, ((11, 2, 0),), ()),                         # a link into the leader
-    (10, ((11, 3, 3),), ()),                         # a self-loop
-    (10, (), ((11, 1, 2, 0),)),                      # no delay
-    (10, (), ((11, 1, 2, 12),)),                     # a delay reaching before step 0
-    (20, (), ((23, 1, 2, MAX_DELAY + 1),)),          # beyond the maximum
+    (10, (1,), ()),                                    # not one mask per step
+    (10, (1, 1 << 12), ()),                            # a bit beyond the 12 links of graph 0
+    (10, (), ((1 << 12, (1,)), (0, ()))),              # the same, delayed
+    (10, (), ((0b11, (1,)), (0, ()))),                 # two links delayed, one delay
+    (10, (), ((0b1, (0,)), (0, ()))),                  # no delay
+    (2, (), ((0b1, (3,)), (0, ()))),                   # a delay reaching before step 0
+    (20, (), ((0b1, (MAX_DELAY + 1,)), (0, ()))),      # beyond the maximum
+    (10, (0b110, 0), ((0b100, (2,)), (0, ()))),        # a link both dropped and delayed
 ])
-def test_malformed_fault_rows_drop_the_grant(first, drops, delays):
-    assert reason(codec.decode_grant, grant_with(drops, delays, first=first), RID, 2) == "malformed"
+def test_malformed_link_masks_drop_the_grant(first, drops, delays):
+    assert reason(codec.decode_grant, grant_with(drops, delays, first=first), RID, links=(12,)) == "malformed"
 
 
-def test_fault_rows_of_a_wrong_size_or_type_or_too_many_are_malformed():
-    head = [VERSION, Tag.GRANT, RID, 14, 10, [0, 0, 0, 0], 8]
-    rows = np.array([[11, 1, 2]], dtype="<i4").tobytes()
-    assert codec.decode_grant(msgpack.packb(head + [rows, b""], use_bin_type=True), RID, 2).drops == ((11, 1, 2),)
-    for body in (head + [rows[:-1], b""], head + [[11, 1, 2], b""], head + [rows, rows], head + [rows]):
-        assert reason(codec.decode_grant, msgpack.packb(body, use_bin_type=True), RID, 2) == "malformed"
-    many = np.zeros((MAX_GRANT_FAULTS + 1, 3), dtype="<i4")
-    many[:, 0] = 11
-    many[:, 1] = np.arange(MAX_GRANT_FAULTS + 1) // 1000
-    many[:, 2] = 1 + np.arange(MAX_GRANT_FAULTS + 1) % 1000 + 1000  # sorted, distinct, j != i
-    assert reason(codec.decode_grant, msgpack.packb(head + [many.tobytes(), b""], use_bin_type=True), RID, 2) == "malformed"
-    assert len(codec.decode_grant(msgpack.packb(head + [many[:-1].tobytes(), b""], use_bin_type=True), RID, 2).drops) \
-        == MAX_GRANT_FAULTS
-    with pytest.raises(ProtocolError):
-        codec.encode(Grant(run_id=RID, upto=3, first=0, sigma=(0,), window=1, drops=((0, -1, 2),)))
+def test_link_masks_of_a_wrong_form_are_malformed():
+    head = [VERSION, Tag.GRANT, RID, 14, 10, [0, 0], 8]
+    assert codec.decode_grant(msgpack.packb(head + [[b"\x05", b""], []], use_bin_type=True), RID, 2).drops == (5, 0)
+    for tail in ([[b"\x05\x00", b""], []],         # a trailing zero byte: not minimal
+                 [[5, b""], []],                     # an int, not binary
+                 [b"\x05", []],                      # not a list
+                 [[], [[b"\x01"], [b"", b""]]],      # a delay entry without its d bytes
+                 [[], [[b"\x01", [1]], [b"", b""]]]):  # d as a list
+        assert reason(codec.decode_grant, msgpack.packb(head + tail, use_bin_type=True), RID, 2) == "malformed"
+    for bad in (Grant(run_id=RID, upto=3, first=0, sigma=(0,), window=1, drops=(-1,)),
+                Grant(run_id=RID, upto=3, first=1, sigma=(0,), window=1, delays=((1, (300,)),))):
+        with pytest.raises(ProtocolError):
+            codec.encode(bad)
 
 
 def test_encoding_out_of_range_integers_is_a_protocol_error():

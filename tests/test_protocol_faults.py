@@ -18,10 +18,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from poscon.agents.follower import FollowerAgent
-from poscon.agents.links import links_for, step_links
+from poscon.agents.links import bits, link_counts, links_for, own_faults, own_links, step_links
 from poscon.coordinator.runtime.faults import PlannedFaults, run_plan, run_realization
-from poscon.shared.errors import ProtocolError, RunError, ScenarioError
-from poscon.shared.model.fault_realization import cut_record
+from poscon.shared.errors import RunError, ScenarioError
+from poscon.shared.model.fault_realization import cut_record, graph_link_rows
 from poscon.shared.model.faults import MAX_DELAY, graph_links, loads_faults
 from poscon.shared.model.load import load_scenario
 from poscon.shared.model.seeded import switching_signal
@@ -30,7 +30,7 @@ from poscon.shared.record.trajectory import load_trajectory
 from poscon.shared.sim.simulator import simulate
 from poscon.shared.theory.generate import generate_scenario
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_GRANT_FAULTS, MAX_WINDOW, Grant
+from poscon.shared.wire.messages import MAX_GRANT_FAULT_BYTES, MAX_WINDOW, Grant
 from tests.conftest import hand_design
 from tests.memory_run import RID, MemoryRun, assert_prefix_of
 
@@ -139,40 +139,55 @@ def test_any_plan_and_seed_reproduce_the_simulator(case):
 # -- the clock's side ----------------------------------------------------------------------------
 
 
+def grant_rows(g: Grant, sc) -> tuple[list[list[int]], list[list[int]]]:
+    """A grant's masks as record rows [k, j, i] and [k, j, i, d] (bits in ``graph_link_rows`` order)."""
+    links = [graph_link_rows(gr).tolist() for gr in sc.graphs]
+    drops, delays = [], []
+    for s, p in enumerate(g.sigma):
+        k = g.first + s
+        if g.drops:
+            drops += [[k, *links[p][b]] for b in bits(g.drops[s])]
+        if g.delays:
+            m, ds = g.delays[s]
+            delays += [[k, *links[p][b], d] for b, d in zip(bits(m), ds)]
+    return drops, delays
+
+
 def test_grants_carry_the_realization_of_their_steps():
     sc = load_scenario("paper")
     run, real = faulty_run(sc, hand_design(sc, 0.3), PLANS["delay"], T=150, seed=2, window=8)
     grants: list[Grant] = []
-    run.network.bus().subscribe(keys.grant(RID), lambda b: grants.append(codec.decode_grant(b, RID)))
+    width = link_counts(sc.graphs)
+    run.network.bus().subscribe(keys.grant(RID), lambda b: grants.append(codec.decode_grant(b, RID, links=width)))
     run.run()
     assert run.clock.error is None
     for g in grants:
         last = g.first + len(g.sigma) - 1
-        drops = [r for r in real.drops.tolist() if g.first <= r[0] <= last]
-        delays = [r for r in real.delays.tolist() if g.first <= r[0] <= last]
-        assert [list(r) for r in g.drops] == drops and [list(r) for r in g.delays] == delays
-    assert sum(len(g.delays) for g in grants) >= len(real.delays)
+        drops, delays = grant_rows(g, sc)
+        assert drops == [r for r in real.drops.tolist() if g.first <= r[0] <= last]
+        assert delays == [r for r in real.delays.tolist() if g.first <= r[0] <= last]
+    assert {r[0] for g in grants for r in grant_rows(g, sc)[1]} == set(real.delays[:, 0].tolist())
 
 
-def test_a_grant_carries_at_most_max_grant_faults_rows():
-    """150 followers, every link lost at every step: ~230 rows a step, so 256 steps would not fit
-    one grant; the clock opens as many as fit, and never fewer than one step."""
-    sc = generate_scenario(150, seed=1)
-    T = 400
+def test_a_grants_link_masks_stay_within_their_byte_budget():
+    """3000 followers, 9058 links a graph, half lost at every step: 257 steps of masks would not
+    fit the budget; the clock opens as many as fit (one step at least), and they carry the plan."""
+    sc = generate_scenario(3000, seed=1, extra_edges=1500)
+    T = 300
     sigma = switching_signal(sc, T, 0)
-    real = run_realization(loads_faults('[[fault]]\nkind = "bernoulli"\nlinks = "all"\np = 1.0\n', "p", sc), sc, T, 0)
+    real = run_realization(loads_faults('[[fault]]\nkind = "bernoulli"\nlinks = "all"\np = 0.5\n', "p", sc), sc, T, 0)
     pf = PlannedFaults(real, sc, T, sigma)
-    per_step = np.diff(np.asarray(real.drop_offsets))
-    assert per_step.min() * MAX_WINDOW > MAX_GRANT_FAULTS
-    for first in (0, 17, 130):
+    for first in (0, 150):
         last = pf.limit(first, first + MAX_WINDOW - 1)
-        drops, delays = pf.rows(first, last)
-        assert first <= last < first + MAX_WINDOW - 1
-        assert len(drops) + len(delays) <= MAX_GRANT_FAULTS < len(drops) + per_step[last + 1]
-        assert [list(r) for r in drops] == [r for r in real.drops.tolist() if first <= r[0] <= last]
-        assert codec.decode_grant(codec.encode(Grant(run_id=RID, upto=last, first=first, sigma=tuple(
-            int(p) for p in sigma[first:last + 1]), window=MAX_WINDOW, drops=drops)), RID).drops == drops
-    assert pf.limit(T - 3, T) == T  # the final step T has no fault rows
+        assert first < last < first + MAX_WINDOW - 1
+        drops, delays = pf.masks(first, last)
+        g = Grant(run_id=RID, upto=last, first=first, sigma=tuple(int(p) for p in sigma[first:last + 1]),
+                  window=MAX_WINDOW, drops=drops, delays=delays)
+        payload = codec.encode(g)
+        assert MAX_GRANT_FAULT_BYTES // 4 < len(payload) <= MAX_GRANT_FAULT_BYTES
+        back = codec.decode_grant(payload, RID, links=link_counts(sc.graphs))
+        assert back == g and grant_rows(back, sc)[0] == [r for r in real.drops.tolist() if first <= r[0] <= last]
+    assert pf.limit(T - 3, T) == T  # the final step T has no masks
 
 
 def test_a_realization_of_another_run_is_refused():
@@ -207,22 +222,21 @@ def test_a_given_plan_replaces_the_scenarios_own(tmp_path):
 # -- what the followers let go -------------------------------------------------------------------
 
 
-def test_a_grant_whose_faults_do_not_fit_the_graph_is_dropped_as_malformed():
-    """A rogue repeats every grant with one more drop row, on a link 3 -> 1 that no graph has:
-    follower 1 drops each copy ("malformed"), the others take it (their rows are the clock's),
-    and nothing changes in the values."""
+def test_a_grant_whose_masks_do_not_fit_the_graphs_is_dropped_as_malformed():
+    """A rogue repeats every grant with one more bit in the first step's drop mask, beyond the
+    links of that step's graph: every agent drops each copy ("malformed"), nothing changes."""
     sc = load_scenario("paper")
-    assert (3, 1) not in graph_links(sc)
     run, real = faulty_run(sc, hand_design(sc, 0.3), PLANS["bernoulli"], T=120, seed=5, window=16)
     rogue = run.network.bus()
     pub = rogue.publisher(keys.grant(RID))
+    width = link_counts(sc.graphs)
     forged = []
 
     def on_grant(payload: bytes) -> None:
         g = codec.decode_grant(payload, RID)
-        if g.sigma and len(forged) < 50 and (g.first, 3, 1) not in g.drops:  # not our own copy
-            drops = tuple(sorted(g.drops + ((g.first, 3, 1),)))
+        if g.drops and len(forged) < 50 and not g.drops[0] >> width[g.sigma[0]]:  # not our own copy
             forged.append(g)
+            drops = (g.drops[0] | 1 << width[g.sigma[0]], *g.drops[1:])
             pub.put(codec.encode(Grant(run_id=RID, upto=g.upto, first=g.first, sigma=g.sigma, window=g.window,
                                        drops=drops, delays=g.delays)))
 
@@ -230,23 +244,29 @@ def test_a_grant_whose_faults_do_not_fit_the_graph_is_dropped_as_malformed():
     run.run()
     assert forged
     d = run.dropped()
-    assert d[1].pop("malformed") == len(forged)
+    for a in (0, *sc.ids):
+        assert d[a].pop("malformed") == len(forged), a
     assert_prefix_of(run.trajectory(), simulate(sc, run.design, steps=run.T, seed=5, faults=real))
     want = expected_link_drops(real, sc)
     assert all(d[i] == ({"link_dropped": want[i]} if want[i] else {}) for i in sc.ids), d
 
 
-def test_step_links_keep_order_and_refuse_a_fault_on_a_link_of_another_graph():
+def test_a_followers_bits_name_its_in_links_and_keep_the_summation_order():
+    sc = load_scenario("paper")  # G1: follower 5 hears 0, 3, 4; G2: follower 3 hears 0, 2, 4
+    own = own_links(sc.graphs, 5)
+    rows = [graph_link_rows(g).tolist() for g in sc.graphs]
+    assert sorted(own[0].sender.values()) == [0, 3, 4] and all(rows[0][b] == [j, 5] for b, j in own[0].sender.items())
+    everything = sum(1 << b for b in range(len(rows[0])))
+    g = Grant(run_id=RID, upto=3, first=2, sigma=(0, 0), window=4, drops=(everything, 0),
+              delays=((0, ()), (own[0].mask & -own[0].mask, (2,))))
+    assert own_faults(g, own, 0) == {2: ([0, 3, 4], {}), 3: ([], {0: 2})}
+    assert own_faults(g, own, 3) == {3: ([], {0: 2})}
     sl = step_links((0, 2, 4, 6), 1, 7, [2], {4: 3})
     assert sl.nb == (0, 4, 6) and sl.reads == ((0, 7), (4, 4), (6, 7)) and sl.cut == frozenset({2})
     assert sl.need == ((4, 1), (6, 1)) and sl.hears_leader
     cache: dict = {}
     a, b = links_for(cache, (0, 2, 4), 1, 7, [0, 4], {}), links_for(cache, (0, 2, 4), 1, 9, [0, 4], {})
     assert a is b and a.nb == (2,) and a.reads is None and not a.hears_leader  # drops only: shared
-    for cut, late in (([3], {}), ([], {5: 1}), ([2], {2: 1})):
-        with pytest.raises(ProtocolError) as ei:
-            step_links((0, 2, 4), 0, 7, cut, late)
-        assert ei.value.reason == "malformed"
 
 
 def test_a_follower_without_delays_refuses_a_plan_with_delays():

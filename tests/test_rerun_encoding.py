@@ -35,6 +35,10 @@ def test_scalar_column_is_the_public_scalars_column(shape):
     assert_same_column(scalar_column(values[::2]), list(rr.Scalars.columns(scalars=values[::2]))[0])  # a view
 
 
+def flat_edges(rows):
+    return [a for r in rows for a, _ in r], [b for r in rows for _, b in r], [len(r) for r in rows]
+
+
 def test_edge_column_is_the_public_graph_edges_column():
     import rerun as rr
 
@@ -43,19 +47,26 @@ def test_edge_column_is_the_public_graph_edges_column():
     many = [tuple((str(i), str(j)) for j in range(i % 3 + 1)) + (("x", str(i)),) for i in range(70)]
     for rows in ([g1], [g1, g2, g1], [g2, (), g2], [()], many):
         [want] = list(rr.GraphEdges.columns(edges=[e for r in rows for e in r]).partition([len(r) for r in rows]))
-        assert_same_column(edge_column(rows), want)
+        assert_same_column(edge_column(*flat_edges(rows)), want)
+    firsts, seconds, lengths = flat_edges([g1, g2])  # numpy object arrays, as the encoder passes them
+    [want] = list(rr.GraphEdges.columns(edges=list(g1 + g2)).partition([3, 2]))
+    assert_same_column(edge_column(np.array(firsts, dtype=object), np.array(seconds, dtype=object),
+                                   np.array(lengths)), want)
 
 
 def test_node_columns_are_the_public_graph_nodes_columns():
     import rerun as rr
 
     rows = [[("1", "1", (1.0, 2.5), (214, 39, 40), 5.0), ("2", "2 absent", (-3.0, 4.0), (90, 90, 90), 5.0)], [],
-            [("0", "leader", (0.0, -120.0), (1, 2, 3), 5.0)]]
+            [("0", "leader", (0.0, -120.0), (1, 2, 3), 4.0)]]
     flat = [nd for r in rows for nd in r]
+    lengths = [len(r) for r in rows]
     want = list(rr.GraphNodes.columns(node_ids=[nd[0] for nd in flat], labels=[nd[1] for nd in flat],
                                       positions=[nd[2] for nd in flat], colors=[nd[3] for nd in flat],
-                                      radii=[nd[4] for nd in flat]).partition([len(r) for r in rows]))
-    got = node_columns(rows)
+                                      radii=[nd[4] for nd in flat]).partition(lengths))
+    got = node_columns(np.array([nd[0] for nd in flat], dtype=object), np.array([nd[1] for nd in flat], dtype=object),
+                       np.array([nd[2] for nd in flat]), np.array([nd[3] for nd in flat]),
+                       np.array([nd[4] for nd in flat]), np.array(lengths))
     assert len(got) == len(want) == 5
     for g, w in zip(got, want):
         assert_same_column(g, w)

@@ -18,12 +18,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from poscon.coordinator.viz import replay
 from poscon.coordinator.viz.faults import MAX_LINKS_SHOWN, BlockFaults, FaultRecord
 from poscon.coordinator.viz.options import RerunOptions
 from poscon.coordinator.viz.sink import RerunSink
-from poscon.shared.model.fault_realization import realize
+from poscon.shared.model.fault_realization import graph_link_rows, realization_from_arrays, realize
 from poscon.shared.model.faults import loads_faults
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import switching_signal
@@ -69,9 +71,6 @@ step = 185
 """
 """Every kind the record holds: a drop window (2 -> 3 is in both graphs of ``paper``), random
 losses, a delay, a crash with restart and one without (absent to the end)."""
-
-DROPS_ONLY = PLAN.split("[[fault]]\nkind = \"delay\"")[0]
-
 
 def faulty_run(sc: Scenario, plan: str, steps: int | None = None) -> tuple[Any, Trajectory]:
     from poscon.shared.sim.simulator import simulate
@@ -123,6 +122,38 @@ def test_graph_rows_follow_the_effective_graph(run, tmp_path, block, batch):
     assert 45 in edges and ("2", "3") in edges[45] and overlay[45] == (set(), set())
     assert overlay[140][1] == {"3"} and not any("3" in a for a in edges[140])
     assert overlay[170] == (set(), set()) and overlay[185][1] == {"1"}
+
+
+def cut(traj: Trajectory, T: int, faults: dict | None) -> Trajectory:
+    """The first T steps of traj, with another fault record."""
+    return Trajectory(k=traj.k[: T + 1], sigma=traj.sigma[:T], x0=traj.x0[: T + 1], y0=traj.y0[: T + 1],
+                      followers={i: type(f)(x=f.x[: T + 1], w=f.w[: T + 1], y=f.y[: T + 1], e=f.e[: T + 1],
+                                            u=f.u[:T], eta=f.eta[: T + 1]) for i, f in traj.followers.items()},
+                      graph_names=traj.graph_names, controller=traj.controller, faults=faults)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1), p=st.floats(0, 1), block=st.integers(1, 40), batch=st.integers(1, 23))
+def test_any_fault_record_is_drawn_as_it_says(run, tmp_path, seed, p, block, batch):
+    """A random record (each link in use dropped with probability p at each step, a follower
+    absent for a random span, maybe to the end), cut into random calls and blocks: graph rows
+    exactly where the effective graph changes, the overlay and the gaps as the record says."""
+    sc, design, traj = run
+    T = 70
+    rng = np.random.default_rng(seed)
+    i = int(rng.choice(sc.ids))
+    start = int(rng.integers(0, T))
+    stop = int(rng.integers(start + 1, T + 1))
+    links = [graph_link_rows(g) for g in sc.graphs]
+    drops = [[k, j, d] for k in range(T) for j, d in links[int(traj.sigma[k])].tolist()
+             if rng.random() < p and not (start <= k < stop and i in (j, d))]
+    faults = {"fault_drops": np.array(drops, dtype=np.int64).reshape(-1, 3),
+              "fault_delays": np.zeros((0, 4), dtype=np.int64),
+              "fault_absent": np.array([[i, start, stop]] if rng.random() < 0.7 else [], dtype=np.int64).reshape(-1, 3)}
+    short = cut(traj, T, faults)
+    realization_from_arrays(faults, sc, short.sigma)  # a valid record
+    path = tmp_path / f"r-{seed}-{block}-{batch}.rrd"
+    assert_matches(recorded(sc, design, short, path, batch=batch, block_steps=block, max_pending=10_000), sc, short)
 
 
 def test_drops_and_restores_are_events_naming_link_and_step(run, tmp_path):
@@ -187,8 +218,8 @@ def test_many_drops_at_a_step_make_one_graph_row_and_one_line(paper, tmp_path):
 
 def test_marks_and_the_record_draw_the_same(run, tmp_path):
     """The same drops given as mark_link calls (a drop run starts: "dropped"; the step after it
-    ends: "ok", as the recorder of a live run sends them) and as the fault record give the same
-    graph rows and drop and restore lines."""
+    ends: "ok") and as the fault record give the same recording: graph rows, marks, drop and
+    restore lines."""
     sc, design, traj = run
     plain = Trajectory(k=traj.k, sigma=traj.sigma, x0=traj.x0, y0=traj.y0, followers=traj.followers,
                        graph_names=traj.graph_names, controller=traj.controller,
@@ -305,14 +336,13 @@ def test_late_viewer_sees_the_current_faults(run, tmp_path):
 
 def test_replay_of_a_simulated_faulty_run_is_the_live_recording(paper, tmp_path):
     """`poscon simulate --faults PLAN` writes the run; `poscon replay --rerun save` of it and the
-    recorder of a live run fed the same rows and plan record the same thing, entity by entity
-    (and both equal the trajectory). The live recorder marks links (``mark_link``), the replay
-    gives the fault record (``log_block(faults=...)``): drops only, the kinds a distributed run
-    supports."""
+    recorder of a live run (``runtime.recorder.Recorder``, which hands the sink each block's fault
+    rows) fed the same rows and plan record the same thing, entity by entity, and both equal the
+    trajectory: drops, delays, absences."""
     from poscon.coordinator.runtime.faults import run_realization
     from poscon.coordinator.runtime.recorder import Recorder
 
-    (tmp_path / "plan.toml").write_text(DROPS_ONLY)
+    (tmp_path / "plan.toml").write_text(PLAN)
     out = tmp_path / "run"
     p = subprocess.run([sys.executable, "-m", "poscon.coordinator.cli", "simulate", "paper", "--faults",
                         str(tmp_path / "plan.toml"), "--out", str(out), "--no-figures"],
@@ -321,9 +351,10 @@ def test_replay_of_a_simulated_faulty_run_is_the_live_recording(paper, tmp_path)
     assert replay.main([str(out), "--rerun", "save"]) == 0
     replayed = read_recording(out / "replay.rrd")
     traj = load_trajectory(out)
+    assert len(traj.faults["fault_absent"]) == 2 and len(traj.faults["fault_delays"]) > 0
     assert_matches(replayed, paper, traj)
 
-    plan = loads_faults(DROPS_ONLY, "plan.toml", paper)
+    plan = loads_faults(PLAN, "plan.toml", paper)
     T = traj.steps
     sink = save_sink(paper, hand_design(paper, 0.3), tmp_path / "live.rrd")
     recorder = Recorder(paper, T, sink, faults=run_realization(plan, paper, T, None))

@@ -66,3 +66,30 @@ def test_poscon_run_streams_live_and_saves(tmp_path):
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 0, p.stdout + p.stderr
         assert_run_streamed(out, server_file)
+
+
+@pytest.mark.slow
+def test_poscon_run_under_faults_records_what_replay_shows(tmp_path):
+    """A distributed run under a drop plan: its run.rrd shows the links leaving the graph and
+    coming back as the fault record says, and `poscon replay` of the run directory records the
+    same thing, entity by entity."""
+    from .rerun_support import assert_matches, expected_graph, read_recording, verify
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text('[[fault]]\nkind = "drop"\nlinks = [[2, 3]]\nboth = true\nfrom = 25\nto = 45\n\n'
+                    '[[fault]]\nkind = "bernoulli"\nlinks = [[4, 5], [0, 5], [0, 3]]\np = 0.3\nfrom = 60\nto = 120\n')
+    out = tmp_path / "run"
+    p = subprocess.run(poscon_cmd("run", "paper", "--faults", str(plan), "--out", str(out)),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    p = subprocess.run(poscon_cmd("replay", str(out), "--rerun", "save"), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    sc, _, traj = read_run_dir(out)
+    assert traj.faults is not None and len(traj.faults["fault_drops"]) > 0
+    assert verify(out / "run.rrd").returncode == 0
+    live, replayed = read_recording(out / "run.rrd"), read_recording(out / "replay.rrd")
+    assert_matches(live, sc, traj)
+    assert len(expected_graph(sc, traj)) > 20  # the drops are drawn, not only the switches
+    assert live.keys() == replayed.keys()
+    for ent in live:
+        assert live[ent] == replayed[ent], ent

@@ -36,10 +36,10 @@ WAIT = 20.0
 R = "run-1"
 CONCRETE = [keys.observer(R, 3, 1), keys.observer(R, 12, 0), keys.leader(R), keys.record(R, 2), keys.grant(R),
             keys.end(R), keys.ready(R, 0), keys.report(R, 7), keys.alive_clock(R), keys.alive_agent(R, 5),
-            keys.leader("run-2"), keys.alive_agent("run-2", 5), f"poscon/v1/{R}", f"poscon/v1/{R}/alive"]
+            keys.leader("run-2"), keys.alive_agent("run-2", 5), f"{keys.ROOT}/{R}", f"{keys.ROOT}/{R}/alive"]
 PATTERNS = [keys.alive_sub(R), keys.ready_sub(R), keys.report_sub(R),  # poscon's subscriptions
-            *CONCRETE[:5], f"poscon/v1/{R}/**", "poscon/v1/*/leader", "poscon/**/agent/5", "**",
-            f"poscon/v1/{R}/*", f"poscon/v1/{R}/ctl/*", "poscon/**/alive/**", "*/*/*/obs/*/*"]
+            *CONCRETE[:5], f"{keys.ROOT}/{R}/**", f"{keys.ROOT}/*/leader", "poscon/**/agent/5", "**",
+            f"{keys.ROOT}/{R}/*", f"{keys.ROOT}/{R}/ctl/*", "poscon/**/alive/**", "*/*/*/obs/*/*"]
 
 
 @pytest.mark.parametrize("pattern", PATTERNS)
@@ -51,8 +51,8 @@ def test_memory_matching_is_zenohs_for_poscons_keys(pattern):
 def test_the_matching_table_has_both_verdicts():
     verdicts = {key_matches(p, k) for p in PATTERNS for k in CONCRETE}
     assert verdicts == {True, False}
-    assert key_matches(keys.alive_sub(R), f"poscon/v1/{R}/alive")  # ** is zero chunks too
-    assert not key_matches(keys.ready_sub(R), f"poscon/v1/{R}/ready")  # * is exactly one
+    assert key_matches(keys.alive_sub(R), f"{keys.ROOT}/{R}/alive")  # ** is zero chunks too
+    assert not key_matches(keys.ready_sub(R), f"{keys.ROOT}/{R}/ready")  # * is exactly one
 
 
 @pytest.fixture

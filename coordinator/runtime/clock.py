@@ -22,7 +22,8 @@ clock feeds. What it guarantees:
 - **Faults.** Under a fault plan the clock holds its realization (drawn once for the run's
   sigma and seed, ``runtime.faults``) and each grant carries the drops and delays of the steps it
   opens, as sigma; the followers apply them (``agents.links``), so the run is the simulator's
-  under the same plan. A grant carries at most ``MAX_GRANT_FAULTS`` rows (fewer steps if need be).
+  under the same plan. A grant's link masks take at most ``MAX_GRANT_FAULT_BYTES`` (fewer steps
+  if need be).
 - **Heartbeat.** With nothing new to grant, the clock repeats its grant every
   ``messages.heartbeat_period(deadline)``, so waiting agents know it is alive.
 
@@ -49,10 +50,9 @@ from poscon.shared.model.seeded import switching_signal
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_WINDOW, STARTUP_TIMEOUT, Drops, End, Grant, heartbeat_period
+from poscon.shared.wire.messages import (DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT, Drops, End, Grant,
+                                         heartbeat_period)
 
-DEFAULT_WINDOW = 64
-"""Grant window W when none is given: the rate stops rising beyond it (deploy/RUNTIME.md)."""
 LOOP_PERIOD = 0.25
 """Longest wait of the main loop once the run has started: how late a deadline may be noticed."""
 ROLL_CALL_PERIOD = 0.5
@@ -229,7 +229,7 @@ class Clock:
         self.t_grant = self.time.monotonic()
         last_sigma = min(upto, self.T - 1)
         sig = tuple(int(p) for p in self.sigma[first:last_sigma + 1])
-        drops, delays = ((), ()) if self.faults is None or last_sigma < first else self.faults.rows(first, last_sigma)
+        drops, delays = ((), ()) if self.faults is None or last_sigma < first else self.faults.masks(first, last_sigma)
         new = max(first, self.upto + 1)
         if new <= last_sigma:
             self.recorder.granted(new, sig[new - first:])

@@ -14,22 +14,17 @@ import argparse
 import sys
 import threading
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
-from poscon.agents.process import planned_steps
-from poscon.coordinator.runtime.clock import DEFAULT_WINDOW, Clock, ClockOptions
-from poscon.coordinator.runtime.faults import run_plan, run_realization
-from poscon.coordinator.runtime.recorder import Recorder, runtime_summary
 from poscon.coordinator.viz.options import RerunOptions, add_rerun_args, options_from_args
 from poscon.shared.cli.args import add_runtime_args, runtime_options
 from poscon.shared.cli.exits import EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import RunError
-from poscon.shared.model.gains import Design, read_design
-from poscon.shared.model.load import load_scenario
-from poscon.shared.model.scenario import Scenario
-from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
-from poscon.shared.transport.zenoh_bus import open_bus
-from poscon.shared.wire.messages import MAX_WINDOW, STARTUP_TIMEOUT
+from poscon.shared.wire.messages import DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT
+
+if TYPE_CHECKING:  # main() imports the runtime (numpy, zenoh): `poscon clock --help` stays instant
+    from poscon.shared.model.gains import Design
+    from poscon.shared.model.scenario import Scenario
 
 SINK_READY_WAIT = 2.0
 """Seconds the clock gives the Rerun outputs to open (import, connect) while the agents start."""
@@ -80,6 +75,15 @@ def _print_progress(k: int, T: int) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = clock_parser().parse_args(argv)
+    from poscon.agents.process import planned_steps
+    from poscon.coordinator.runtime.clock import Clock, ClockOptions
+    from poscon.coordinator.runtime.faults import run_plan, run_realization
+    from poscon.coordinator.runtime.recorder import Recorder, runtime_summary
+    from poscon.shared.model.gains import read_design
+    from poscon.shared.model.load import load_scenario
+    from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
+    from poscon.shared.transport.zenoh_bus import open_bus
+
     opts = runtime_options(args)
     prepare_runtime_process(opts)  # before zenoh and Rerun start threads: they inherit the policy
     sc = load_scenario(args.scenario)

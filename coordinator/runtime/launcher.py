@@ -1,4 +1,5 @@
-"""``poscon run [SCENARIO] [--out DIR] [--steps T] [--seed S] [--faults PLAN] ...``: a whole distributed run on this machine.
+"""``poscon run [SCENARIO] [--out DIR] [--steps T] [--seed S] [--faults PLAN] ...``: a whole
+distributed run on this machine.
 
 1. loads the scenario (default ``paper``) and the fault plan (``--faults``, else the scenario's
    ``[[fault]]`` tables: a bad or unsupported plan ends here, exit 2, nothing started), computes
@@ -40,19 +41,18 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Sequence
+from typing import IO, TYPE_CHECKING, Sequence
 
-from poscon.agents.process import planned_steps
-from poscon.coordinator.runtime.clock import ClockOptions
-from poscon.coordinator.runtime.faults import run_plan
 from poscon.coordinator.viz.options import add_rerun_args, options_from_args, rerun_argv
 from poscon.shared.cli.args import add_process_args, process_kwargs
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from poscon.shared.errors import RunError, ScenarioError
-from poscon.shared.model.load import load_scenario
-from poscon.shared.model.scenario import Scenario
 from poscon.shared.transport.options import DEFAULT_DEADLINE, RuntimeOptions
 from poscon.shared.wire.messages import STARTUP_TIMEOUT
+
+if TYPE_CHECKING:  # the run's modules load numpy: imported when a run is planned, so --help is instant
+    from poscon.coordinator.runtime.clock import ClockOptions
+    from poscon.shared.model.scenario import Scenario
 
 LISTEN_TIMEOUT = 30.0
 """Seconds the clock may take to open its session and listen."""
@@ -340,6 +340,11 @@ def run_parser() -> argparse.ArgumentParser:
 
 def plan_from_args(args: argparse.Namespace) -> RunPlan:
     """The validated plan (``ScenarioError`` names the flag: exit 2 before any process starts)."""
+    from poscon.agents.process import planned_steps
+    from poscon.coordinator.runtime.clock import ClockOptions
+    from poscon.coordinator.runtime.faults import run_plan
+    from poscon.shared.model.load import load_scenario
+
     sc = load_scenario(args.scenario)
     path = Path(args.scenario)
     scenario_arg = str(path.resolve()) if path.is_file() else args.scenario

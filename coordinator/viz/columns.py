@@ -1,8 +1,8 @@
 """Rerun columns built from Arrow arrays directly: the columns the archetypes' ``columns()`` build
 (tests/test_rerun_encoding.py checks that descriptor and data are equal), without their per-value
-Python conversion, which costs ~5 us per graph edge or node and, for Scalars, more than the data
-at a run's block sizes. A faulty run draws a new graph row at almost every step, so the graph
-columns must cost per block, not per edge.
+Python conversion and validation, which cost more than the data at a run's block sizes. A faulty
+run draws a new graph row at almost every step, so the graph columns must cost per block, not per
+edge.
 
 Importing this module imports nothing but numpy; rerun and pyarrow are imported when a column is built.
 """
@@ -12,10 +12,6 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
-
-Edge = tuple[str, str]
-"""(first, second) node ids of a graph edge."""
-Rgb = tuple[int, int, int]
 
 
 def scalar_column(values: np.ndarray) -> Any:
@@ -29,40 +25,37 @@ def scalar_column(values: np.ndarray) -> Any:
                               offsets=np.arange(0, n * d + 1, d, dtype=np.int32))
 
 
-def edge_column(rows: Sequence[Sequence[Edge]]) -> Any:
-    """One row of edges per entry, as a ``GraphEdges`` column
-    (``rr.GraphEdges.columns(edges=...).partition(...)``)."""
+def edge_column(firsts: Sequence[str], seconds: Sequence[str], lengths: Sequence[int]) -> Any:
+    """Edges (firsts[e], seconds[e]), ``lengths[r]`` of them in row r, as a ``GraphEdges`` column
+    (``rr.GraphEdges.columns(edges=...).partition(lengths)``)."""
     import pyarrow as pa
     import rerun as rr
 
-    firsts = [a for row in rows for a, _ in row]
-    seconds = [b for row in rows for _, b in row]
     struct = pa.StructArray.from_arrays(
         [pa.array(firsts, pa.utf8()), pa.array(seconds, pa.utf8())],
         fields=[pa.field("first", pa.utf8(), nullable=False), pa.field("second", pa.utf8(), nullable=False)])
     return rr.ComponentColumn(rr.GraphEdges.descriptor_edges(), rr.components.GraphEdgeBatch(struct),
-                              lengths=[len(r) for r in rows])
+                              lengths=lengths)
 
 
-def node_columns(rows: Sequence[Sequence[tuple[str, str, tuple[float, float], Rgb, float]]]) -> list[Any]:
-    """One row of nodes per entry, each node (id, label, position, colour, radius), as the
-    ``GraphNodes`` columns node_ids, positions, colors, labels, radii (``rr.GraphNodes.columns(
-    node_ids=..., labels=..., positions=..., colors=..., radii=...).partition(...)``)."""
+def node_columns(ids: Sequence[str], labels: Sequence[str], positions: np.ndarray, colors: np.ndarray,
+                 radii: np.ndarray, lengths: Sequence[int]) -> list[Any]:
+    """Nodes (ids, labels, positions (M, 2), colors (M, 3) RGB, radii (M,)), ``lengths[r]`` of them in
+    row r, as the ``GraphNodes`` columns (``rr.GraphNodes.columns(node_ids=..., positions=...,
+    colors=..., labels=..., radii=...).partition(lengths)``, in that order)."""
     import pyarrow as pa
     import rerun as rr
 
-    nodes = [nd for row in rows for nd in row]
-    lengths = [len(r) for r in rows]
-    ids = pa.array([nd[0] for nd in nodes], pa.utf8())
-    labels = pa.array([nd[1] for nd in nodes], pa.utf8())
     xy = pa.FixedSizeListArray.from_arrays(
-        pa.array(np.array([nd[2] for nd in nodes], dtype=np.float32).reshape(-1), pa.float32()),
+        pa.array(np.asarray(positions, dtype=np.float32).reshape(-1), pa.float32()),
         type=pa.list_(pa.field("item", pa.float32(), nullable=False), 2))
-    rgba = pa.array([(r << 24) | (g << 16) | (b << 8) | 0xFF for *_, (r, g, b), _ in nodes], pa.uint32())
-    radii = pa.array([nd[4] for nd in nodes], pa.float32())
+    rgb = np.asarray(colors, dtype=np.uint32).reshape(-1, 3)
+    rgba = (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(0xFF)
     gn, c = rr.GraphNodes, rr.components
-    return [rr.ComponentColumn(gn.descriptor_node_ids(), c.GraphNodeBatch(ids), lengths=lengths),
+    return [rr.ComponentColumn(gn.descriptor_node_ids(), c.GraphNodeBatch(pa.array(ids, pa.utf8())), lengths=lengths),
             rr.ComponentColumn(gn.descriptor_positions(), c.Position2DBatch(xy), lengths=lengths),
-            rr.ComponentColumn(gn.descriptor_colors(), c.ColorBatch(rgba), lengths=lengths),
-            rr.ComponentColumn(gn.descriptor_labels(), c.TextBatch(labels), lengths=lengths),
-            rr.ComponentColumn(gn.descriptor_radii(), c.RadiusBatch(radii), lengths=lengths)]
+            rr.ComponentColumn(gn.descriptor_colors(), c.ColorBatch(pa.array(rgba, pa.uint32())), lengths=lengths),
+            rr.ComponentColumn(gn.descriptor_labels(), c.TextBatch(pa.array(labels, pa.utf8())), lengths=lengths),
+            rr.ComponentColumn(gn.descriptor_radii(),
+                               c.RadiusBatch(pa.array(np.asarray(radii, dtype=np.float32), pa.float32())),
+                               lengths=lengths)]

@@ -27,7 +27,7 @@ from poscon.coordinator.viz.blueprint import (ABSENT_COLOR, DROPPED_COLOR, LEADE
                                               TIMELINE, EntityPaths, dropped_id, follower_color, marker_position,
                                               node_positions)
 from poscon.coordinator.viz.columns import edge_column, node_columns, scalar_column
-from poscon.coordinator.viz.faults import NO_GRAPH, BlockFaults, FaultSteps, FaultTracker, Link
+from poscon.coordinator.viz.faults import NO_GRAPH, BlockFaults, FaultSteps, FaultTracker
 from poscon.coordinator.viz.report import info_markdown
 from poscon.shared.record import derived
 from poscon.shared.record.derived import POSITIVITY_TOL
@@ -123,14 +123,16 @@ class Encoder:
     def __init__(self, view: RunView, warn: Warn) -> None:
         self.view = view
         self._warn = warn
-        self._faults = FaultTracker(view.arcs)
-        self._names = [tuple((str(a), str(c)) for a, c in arcs) for arcs in view.arcs]
+        self._faults = FaultTracker(view.arcs, view.sc.ids)
+        ix = self._faults.index
+        pos = node_positions(view.sc.ids)
+        self._mark_ids = np.array([dropped_id(j, i) for j, i in ix.links], dtype=object)
+        self._mark_xy = np.array([marker_position(pos, str(j), str(i)) for j, i in ix.links]).reshape(-1, 2)
+        self._node_xy = np.array([pos[str(i)] for i in ix.ids]).reshape(-1, 2)
         self._sigma_last: int | None = None
         """sigma of the last step received (for change detection across blocks)."""
-        self._shown: tuple[int, tuple[Link, ...], frozenset[int]] | None = None
+        self._shown: tuple[int, np.ndarray, np.ndarray] | None = None
         """(sigma, unused arcs, absent followers) of the graph row last drawn."""
-        self._state: tuple[frozenset[Link], frozenset[int]] = (frozenset(), frozenset())
-        """(links not used, absent followers) as of the last step received."""
         self._had_dropped = False
         self._negative_lines = 0
 
@@ -141,9 +143,7 @@ class Encoder:
 
     def skip(self, b: Block) -> None:
         """A block the output does not receive: keep its fault state for the blocks that follow."""
-        fs = self._faults.block(b.first, b.sigma[:b.n], b.fault_record(), b.links)
-        if fs.changes:
-            self._state = fs.changes[-1][1:]
+        self._faults.block(b.first, b.sigma[:b.n], b.fault_record(), b.links)
 
     def send_static(self, rec: Any) -> None:
         """run/info, the series' names and colours, the graph's nodes."""
@@ -247,8 +247,9 @@ class Encoder:
 
     def _graph_changes(self, b: Block, fs: FaultSteps, chunks: list[Any],
                        events: list[tuple[int, str, str, bool]]) -> None:
-        """A graph row at every step where sigma, the unused links or the absent followers change."""
-        v = self.view
+        """A graph row at every step where sigma, the unused arcs or the absent followers change
+        (one per step, however many links changed), and an event line at every switch."""
+        v, ix = self.view, self._faults.index
         sg, ks = b.sigma[:b.n], b.k
         valid = sg != NO_GRAPH
         bad = valid & ((sg < 0) | (sg >= len(v.arcs)))
@@ -256,62 +257,61 @@ class Encoder:
             self._warn("sigma", f"graph index {int(sg[bad][0])} at step {int(ks[bad][0])} is not one "
                                 f"of the scenario's {len(v.arcs)} graphs; such steps are not drawn")
             valid &= ~bad
-        vs, vk = sg[valid], ks[valid]
-        switches: list[int] = []
-        if vs.size:
-            prev = np.empty_like(vs)
-            prev[0] = -2 if self._sigma_last is None else self._sigma_last
-            prev[1:] = vs[:-1]
-            switches = vk[vs != prev].tolist()
-            self._sigma_last = int(vs[-1])
-        if not switches and not fs.changes:
+        at = np.flatnonzero(valid)
+        if not at.size:
             return
-        changes = {k: (lost, absent) for k, lost, absent in fs.changes}
-        switched = set(switches)
-        steps: list[int] = []
-        rows: list[tuple[int, tuple[Link, ...], frozenset[int]]] = []
-        for kk in sorted(switched | changes.keys()):
-            cur = int(sg[kk - b.first])
-            if kk in switched:
-                events.append((kk, "INFO", f"step {kk}: graph {v.graph_names[cur]} (σ = {cur})", False))
-            self._state = changes.get(kk, self._state)
-            lost, absent = self._state
-            gone = tuple(a for a in v.arcs[cur] if a in lost or a[0] in absent or a[1] in absent)
-            key = (cur, gone, absent)
-            if key != self._shown:
-                self._shown = key
-                steps.append(kk)
-                rows.append(key)
-        if steps:
-            self._graph_rows(steps, rows, chunks)
+        p = sg[at]
+        prev = np.empty_like(p)
+        prev[0] = -2 if self._sigma_last is None else self._sigma_last
+        prev[1:] = p[:-1]
+        switch = p != prev
+        for r in np.flatnonzero(switch).tolist():
+            kk, cur = int(ks[at[r]]), int(p[r])
+            events.append((kk, "INFO", f"step {kk}: graph {v.graph_names[cur]} (σ = {cur})", False))
+        self._sigma_last = int(p[-1])
+        unused = (np.zeros((len(at), len(ix.links)), dtype=bool) if fs.unused is None else fs.unused[at])
+        absent = (np.zeros((len(at), len(ix.ids)), dtype=bool) if fs.absent is None else fs.absent[at])
+        _, last_unused, last_absent = self._shown or (None, unused[0], absent[0])
+        change = switch | (unused != np.concatenate([last_unused[None], unused[:-1]])).any(1)
+        change |= (absent != np.concatenate([last_absent[None], absent[:-1]])).any(1)
+        change[0] |= self._shown is None
+        self._shown = (int(p[-1]), unused[-1].copy(), absent[-1].copy())
+        rows = np.flatnonzero(change)
+        if rows.size:
+            self._graph_rows(ks[at[rows]], p[rows], unused[rows], absent[rows], chunks)
 
-    def _graph_rows(self, steps: list[int], rows: list[tuple[int, tuple[Link, ...], frozenset[int]]],
+    def _graph_rows(self, steps: np.ndarray, p: np.ndarray, unused: np.ndarray, absent: np.ndarray,
                     chunks: list[Any]) -> None:
         import rerun as rr
         from rerun.chunk import Chunk
 
-        p = self.view.paths
-        idx = [rr.TimeColumn(TIMELINE, sequence=steps)]
-        live = [tuple(nm for a, nm in zip(self.view.arcs[cur], self._names[cur]) if a not in gone)
-                for cur, gone, _ in rows]
-        chunks.append(Chunk.from_columns(p.graph, idx, [edge_column(live)]))
+        ix, paths = self._faults.index, self.view.paths
+        live = ix.in_use[p] & ~unused
+        _, u = np.nonzero(live)
+        chunks.append(Chunk.from_columns(paths.graph, [rr.TimeColumn(TIMELINE, sequence=steps)],
+                                         [edge_column(ix.first[u], ix.second[u], live.sum(1))]))
         # graph/dropped: a red ✕ beside each unused arc and a grey "i absent" over an absent
-        # follower (whose arcs need no mark), drawn over the graph; once anything was unused, every
-        # later graph row gets its overlay row (empty or not), so that the overlay clears when the
-        # links return
-        start = 0 if self._had_dropped else next((r for r, (_, gone, absent) in enumerate(rows) if gone or absent),
-                                                 len(rows))
-        if start == len(rows):
+        # follower (whose arcs need no mark), drawn over the graph; from the first row with
+        # anything unused on, every graph row gets its overlay row (empty or not), so that the
+        # overlay clears when the links return
+        faulty = unused.any(1) | absent.any(1)
+        start = 0 if self._had_dropped else (int(np.argmax(faulty)) if faulty.any() else len(steps))
+        if start == len(steps):
             return
         self._had_dropped = True
-        pos = node_positions(self.view.sc.ids)
-        nodes = []
-        for _, gone, absent in rows[start:]:
-            marks = [(dropped_id(a, c), "✕", marker_position(pos, str(a), str(c)), DROPPED_COLOR, 4.0)
-                     for a, c in gone if a not in absent and c not in absent]
-            nodes.append(marks + [(str(i), f"{i} absent", pos[str(i)], ABSENT_COLOR, 5.0) for i in sorted(absent)])
-        chunks.append(Chunk.from_columns(p.dropped, [rr.TimeColumn(TIMELINE, sequence=steps[start:])],
-                                         node_columns(nodes)))
+        marked = unused[start:] & ~ix.touching(absent[start:])
+        mr, mu = np.nonzero(marked)
+        ar, ai = np.nonzero(absent[start:])
+        order = np.argsort(np.concatenate([mr, ar]), kind="stable")  # by row: marks, then absent followers
+        ids = np.concatenate([self._mark_ids[mu], np.array([str(ix.ids[i]) for i in ai], dtype=object)])[order]
+        labels = np.concatenate([np.full(len(mu), "✕", dtype=object),
+                                 np.array([f"{ix.ids[i]} absent" for i in ai], dtype=object)])[order]
+        xy = np.concatenate([self._mark_xy[mu], self._node_xy[ai]])[order]
+        colors = np.array([DROPPED_COLOR] * len(mu) + [ABSENT_COLOR] * len(ai)).reshape(-1, 3)[order]
+        radii = np.array([4.0] * len(mu) + [5.0] * len(ai))[order]
+        lengths = marked.sum(1) + absent[start:].sum(1)
+        chunks.append(Chunk.from_columns(paths.dropped, [rr.TimeColumn(TIMELINE, sequence=steps[start:])],
+                                         node_columns(ids, labels, xy, colors, radii, lengths)))
 
     def _events(self, events: list[tuple[int, str, str, bool]], chunks: list[Any]) -> None:
         import rerun as rr

@@ -16,15 +16,16 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
-import numpy as np
-
-from poscon.coordinator.viz.encoding import NO_GRAPH
-from poscon.coordinator.viz.faults import FaultRecord
 from poscon.shared.errors import ScenarioError
-from poscon.shared.record.rows import NO_INPUT, Shapes
-from poscon.shared.record.trajectory import Trajectory
+
+if TYPE_CHECKING:  # numpy and the record load in the functions: `poscon replay --help` stays instant
+    import numpy as np
+
+    from poscon.coordinator.viz.faults import FaultRecord
+    from poscon.shared.record.rows import Shapes
+    from poscon.shared.record.trajectory import Trajectory
 
 
 REPLAY_BATCH = 256
@@ -63,6 +64,12 @@ def record_rows(traj: Trajectory, shapes: Shapes) -> RecordRows:
 
     Scalar signals, stored 1-D in ``trajectory.npz``, are given back their vector axis; u gets
     the NaN row of step T. Raises ``ScenarioError`` if the arrays do not fit the scenario's layout."""
+    import numpy as np
+
+    from poscon.coordinator.viz.encoding import NO_GRAPH
+    from poscon.coordinator.viz.faults import FaultRecord
+    from poscon.shared.record.rows import NO_INPUT
+
     T = traj.steps
     if set(traj.followers) != set(shapes.followers):
         raise ScenarioError("trajectory.npz", f"followers {sorted(traj.followers)} are not the scenario's "
@@ -147,6 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"poscon replay: no Rerun viewer is listening at {opts.url}: start one with `rerun` "
               "(or use --rerun spawn, --rerun serve-web or --rerun save)", file=sys.stderr)
         return EXIT_FAILED
+    from poscon.shared.record.rows import Shapes
+
     rec = record_rows(traj, Shapes.of(sc))  # a record that does not fit: exit 2 before any output opens
     sink = RerunSink(opts, sc, design, _metadata(run_dir, sc, traj))
     try:

@@ -28,7 +28,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -103,7 +103,7 @@ class RerunSink:
         try:
             S = len(sigma)
             self._check(S, x0, rows)
-            fv = None if faults is None else self._faults_of(faults, first, first + S)
+            fv = None if faults is None else self._faults_of(faults, first, S)
             with self._lock:  # uncontended except when the ticker hands the block off
                 done = 0
                 while done < S:
@@ -120,7 +120,7 @@ class RerunSink:
                     for fid in self._fids:
                         b.rows[fid][r:r + take] = rows[fid][done:end]
                     if fv is not None:
-                        b.faults.append(fv if take == S else checked(fv, first + done, first + end))
+                        b.faults.append(fv)
                     b.n = r + take
                     done = end
                     if b.n == self._cap:
@@ -131,14 +131,14 @@ class RerunSink:
             self._warn("log_block", f"steps {first}.. not streamed ({type(e).__name__}: {e}); "
                                     "later bad steps are counted in stats()")
 
-    def _faults_of(self, faults: BlockFaults, lo: int, hi: int) -> BlockFaults | None:
-        """Copies of the fault rows of steps lo .. hi-1; a malformed record costs only the faults'
-        view of these steps (one warning), never the steps themselves."""
+    def _faults_of(self, faults: BlockFaults, first: int, S: int) -> BlockFaults | None:
+        """Copies of the fault rows of steps first .. first+S-1; a malformed record costs only the
+        faults' view of these steps (one warning), never the steps themselves."""
         try:
-            return checked(faults, lo, hi)
+            return checked(faults)
         except Exception as e:
-            self._bad_faults += hi - lo
-            self._warn("faults", f"fault record of steps {lo}.. not drawn ({type(e).__name__}: {e}); "
+            self._bad_faults += S
+            self._warn("faults", f"fault record of steps {first}.. not drawn ({type(e).__name__}: {e}); "
                                  "later ones are counted in stats()")
             return None
 
@@ -158,38 +158,35 @@ class RerunSink:
         """From step k on, the arc src -> dst (0 = leader) is ``state``: "ok" or "dropped".
 
         At every step where it is an arc of the current graph, a dropped arc leaves the graph's
-        edges and is drawn in ``graph/dropped`` (red endpoints), with an event line where it drops
-        and where it is back, until it is marked "ok" again. For a change the block's fault record
-        does not carry (``log_block(faults=...)`` draws the record's own drops).
+        edges and gets a red ✕ in ``graph/dropped``, with an event line where it drops and where
+        it is back, until it is marked "ok" again. For a change the block's fault record does not
+        carry (``log_block(faults=...)`` draws the record's own drops, and the same way).
         """
-        if self._off:
-            return
-        try:
-            if state not in LINK_STATES:
-                self._warn(f"link-state-{state}", f"mark_link: unknown state {state!r} "
-                                                  f"(states: {', '.join(LINK_STATES)}); ignored")
-                return
-            with self._lock:
-                self._block.links.append((int(k), int(src), int(dst), state))
-        except Exception as e:
-            self._warn("mark_link", f"mark_link failed: {type(e).__name__}: {e}")
+        self._enqueue("mark_link", "state", state, LINK_STATES, lambda b: b.links.append(
+            (int(k), int(src), int(dst), state)))
 
     def fault_event(self, k: int, kind: str, text: str) -> None:
         """A line "step k: text" in the events log, at the level of ``kind`` (``FAULT_LEVELS``:
         drop, restore, delay, crash, rejoin, freeze, late), for what the fault record does not
         hold (a follower frozen for s seconds, a neighbour state that came too late and was
         discarded, how a crash was detected). The record's own changes are drawn and logged without it."""
+        self._enqueue("fault_event", "kind", kind, tuple(FAULT_LEVELS), lambda b: b.notes.append(
+            (int(k), kind, str(text))))
+
+    def _enqueue(self, call: str, field: str, value: str, allowed: Sequence[str],
+                 add: Callable[[Block], None]) -> None:
+        """Add a mark or a note to the current block (``add``), if ``value`` is one of ``allowed``."""
         if self._off:
             return
         try:
-            if kind not in FAULT_LEVELS:
-                self._warn(f"fault-kind-{kind}", f"fault_event: unknown kind {kind!r} "
-                                                 f"(kinds: {', '.join(FAULT_LEVELS)}); ignored")
+            if value not in allowed:
+                self._warn(f"{call}-{field}-{value}", f"{call}: unknown {field} {value!r} "
+                                                      f"({field}s: {', '.join(allowed)}); ignored")
                 return
             with self._lock:
-                self._block.notes.append((int(k), kind, str(text)))
+                add(self._block)
         except Exception as e:
-            self._warn("fault_event", f"fault_event failed: {type(e).__name__}: {e}")
+            self._warn(call, f"{call} failed: {type(e).__name__}: {e}")
 
     def _submit_locked(self) -> None:
         """Hand the current block to every output (in order: the lock is held)."""

@@ -8,9 +8,9 @@ holding little-endian float64 (exact: no decimal round trip). Decoding is strict
 - the array length and every field's type are exact (``True`` is not an int, a float is not an int);
 - vector lengths equal the scenario's (``Shapes``), and every entry is finite;
 - step numbers are in [0, MAX_STEPS], agent ids in [0, 2**31);
-- a Grant's fault rows (little-endian int32 rows in a ``bin``) are sorted, belong to the steps it
-  carries, and name links j -> i with i a follower, j != i, delays 1 <= d <= min(k, MAX_DELAY)
-  (that a link belongs to the graph of its step, only a follower can tell: ``agents.links``).
+- a Grant's link masks (one ``bin`` per step, little-endian, no trailing zero byte) hold bits of
+  the links of each step's graph only (given the graphs' link counts), one delay per delayed link
+  with 1 <= d <= min(k, MAX_DELAY), and no link both dropped and delayed.
 
 Every failure is a ``ProtocolError`` whose ``reason`` is one of ``messages.DROP_REASONS``
 ("malformed", "non_finite", "version", "foreign_run", "wrong_sender").
@@ -27,8 +27,8 @@ import numpy as np
 from poscon.shared.errors import ProtocolError
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.record.rows import Shapes
-from poscon.shared.wire.messages import (MAX_GRANT_FAULTS, MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock,
-                                         ObserverState, Ready, RecordBlock, Report, Tag)
+from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock, ObserverState,
+                                         Ready, RecordBlock, Report, Tag)
 
 _M = TypeVar("_M")
 
@@ -43,7 +43,6 @@ MAX_VEC = 4096
 """Largest vector length, entries."""
 
 _F8 = np.dtype("<f8")
-_I4 = np.dtype("<i4")
 _UNPACK = dict(raw=False, use_list=True, strict_map_key=True, max_str_len=MAX_STR,
                max_bin_len=8 * MAX_VEC * MAX_WINDOW, max_array_len=MAX_ITEMS, max_map_len=MAX_REASONS,
                max_ext_len=0)
@@ -55,14 +54,17 @@ def _vec(a: np.ndarray | None) -> bytes | None:
     return np.ascontiguousarray(a, dtype=_F8).tobytes()
 
 
-def _int_rows(rows: tuple[tuple[int, ...], ...], cols: int) -> bytes:
-    """Fault rows as little-endian int32 (every value is a step <= MAX_STEPS or an agent id)."""
-    if not rows:
-        return b""
-    a = np.array(rows, dtype=np.int64)
-    if a.ndim != 2 or a.shape[1] != cols or a.min() < 0 or a.max() >= 2**31:
-        raise ProtocolError("malformed", f"fault rows are not {cols} non-negative int32 per row")
-    return a.astype(_I4).tobytes()
+def _mask(m: int) -> bytes:
+    """A link mask as little-endian bytes, as few as hold it (0: no byte)."""
+    return m.to_bytes((m.bit_length() + 7) // 8, "little")
+
+
+def _grant_faults(msg: Grant) -> tuple[list[bytes], list[list[bytes]]]:
+    """The wire form of a Grant's masks: a bin per step; per step a pair [mask, one byte per d]."""
+    try:
+        return [_mask(m) for m in msg.drops], [[_mask(m), bytes(ds)] for m, ds in msg.delays]
+    except (OverflowError, TypeError, ValueError, AttributeError) as e:  # a negative mask, a d > 255
+        raise ProtocolError("malformed", f"cannot encode the Grant's link masks: {e}") from None
 
 
 def encode_observer_state(run_id: str, sender: int, step: int, w: np.ndarray) -> bytes:
@@ -84,7 +86,7 @@ def encode(msg: object) -> bytes:
         body = [VERSION, Tag.LEADER_BLOCK, msg.run_id, msg.first, _vec(msg.x0), _vec(msg.y0)]
     elif isinstance(msg, Grant):
         body = [VERSION, Tag.GRANT, msg.run_id, msg.upto, msg.first, list(msg.sigma), msg.window,
-                _int_rows(msg.drops, 3), _int_rows(msg.delays, 4)]
+                *_grant_faults(msg)]
     elif isinstance(msg, End):
         body = [VERSION, Tag.END, msg.run_id, msg.ok, msg.step, msg.agent, msg.message]
     elif isinstance(msg, Ready):
@@ -235,46 +237,61 @@ def decode_leader_block(buf: bytes, shapes: Shapes, run_id: str | None = None) -
     return LeaderBlock(run_id=b[2], first=first, x0=x0, y0=y0)
 
 
-def _fault_rows(v: object, what: str, cols: int, first: int, last: int) -> tuple[tuple[int, ...], ...]:
-    """A Grant's fault rows (k, j, i[, d]): at most MAX_GRANT_FAULTS, steps in [first, last],
-    strictly increasing in (k, j, i), i >= 1, j != i, and for delays 1 <= d <= min(k, MAX_DELAY)."""
-    if type(v) is not bytes:
-        raise _bad(f"{what} are not binary")
-    if not v:
-        return ()
-    n, rem = divmod(len(v), 4 * cols)
-    if rem or n > MAX_GRANT_FAULTS:
-        raise _bad(f"{what} hold {len(v)} bytes: not 1..{MAX_GRANT_FAULTS} rows of {cols} int32")
-    a = np.frombuffer(v, dtype=_I4).reshape(n, cols).astype(np.int64)
-    k, j, i = a[:, 0], a[:, 1], a[:, 2]
-    if k.min() < first or k.max() > last:
-        raise _bad(f"{what}: a step outside the grant's steps {first}..{last}")
-    if j.min() < 0 or i.min() < 1 or (j == i).any():
-        raise _bad(f"{what}: not a link j -> i of agent j >= 0 to another follower i >= 1")
-    if cols == 4 and ((a[:, 3] < 1) | (a[:, 3] > np.minimum(k, MAX_DELAY))).any():
-        raise _bad(f"{what}: a delay outside 1..min(k, MAX_DELAY = {MAX_DELAY})")
-    rows = tuple(map(tuple, a.tolist()))
-    if any(r[:3] >= s[:3] for r, s in zip(rows, rows[1:])):
-        raise _bad(f"{what} are not sorted by (step, j, i), or repeat a link")
-    return rows
+def _entries(v: object, what: str, n: int) -> list:
+    """A Grant's list of per-step entries: empty, or one per step of sigma."""
+    if type(v) is not list or (v and len(v) != n):
+        raise _bad(f"{what} is not a list of one entry per step of sigma")
+    return v
 
 
-def decode_grant(buf: bytes, run_id: str | None = None, n_graphs: int | None = None) -> Grant:
+def _mask_of(b: object, what: str) -> int:
+    if type(b) is not bytes or (b and b[-1] == 0):
+        raise _bad(f"{what}: a mask is not minimal little-endian binary")
+    return int.from_bytes(b, "little")
+
+
+def _grant_masks(b: list, first: int, sigma: tuple[int, ...], links: tuple[int, ...] | None
+                 ) -> tuple[tuple[int, ...], tuple[tuple[int, tuple[int, ...]], ...]]:
+    """(drops, delays) of a Grant body (module docstring)."""
+    n = len(sigma)
+    drops = tuple(_mask_of(m, "drops") for m in _entries(b[7], "drops", n))
+    delays = []
+    for s, pair in enumerate(_entries(b[8], "delays", n)):
+        if type(pair) is not list or len(pair) != 2 or type(pair[1]) is not bytes:
+            raise _bad("delays: an entry is not [mask, d bytes]")
+        m, ds = _mask_of(pair[0], "delays"), tuple(pair[1])
+        k = first + s
+        if m.bit_count() != len(ds):
+            raise _bad(f"delays: {m.bit_count()} links delayed at step {k} with {len(ds)} delays")
+        if ds and not 1 <= min(ds) <= max(ds) <= min(k, MAX_DELAY):
+            raise _bad(f"delays: a delay at step {k} outside 1..min(k, MAX_DELAY = {MAX_DELAY})")
+        if drops and m & drops[s]:
+            raise _bad(f"delays: a link both dropped and delayed at step {k}")
+        delays.append((m, ds))
+    if links is not None:
+        for s, p in enumerate(sigma):
+            if (drops and drops[s] >> links[p]) or (delays and delays[s][0] >> links[p]):
+                raise _bad(f"a link mask of step {first + s} has a bit beyond the {links[p]} links of graph {p}")
+    return drops, tuple(delays)
+
+
+def decode_grant(buf: bytes, run_id: str | None = None, n_graphs: int | None = None,
+                 links: tuple[int, ...] | None = None) -> Grant:
+    """A Grant; ``links`` (each graph's number of links, ``fault_realization.graph_link_rows``)
+    bounds its link masks and, when given, the number of graphs."""
     b = _unpack(buf, Tag.GRANT, 9, run_id)
     upto = _int(b[3], "upto", 0, MAX_STEPS)
     first = _int(b[4], "first", 0, MAX_STEPS)
     if type(b[5]) is not list or len(b[5]) > MAX_WINDOW + 1:
         raise _bad("sigma is not a list of at most MAX_WINDOW + 1 graph indices")
+    if links is not None:
+        n_graphs = len(links)
     hi = (n_graphs - 1) if n_graphs is not None else 2**31 - 1
     sigma = tuple(_int(p, "sigma entry", 0, hi) for p in b[5])
     window = _int(b[6], "window", 1, MAX_WINDOW)
-    last = first + len(sigma) - 1
-    if last > upto:
-        raise _bad(f"sigma runs to step {last}, beyond upto {upto}")
-    drops = _fault_rows(b[7], "drops", 3, first, last)
-    delays = _fault_rows(b[8], "delays", 4, first, last)
-    if len(drops) + len(delays) > MAX_GRANT_FAULTS:
-        raise _bad(f"{len(drops) + len(delays)} fault rows, more than MAX_GRANT_FAULTS = {MAX_GRANT_FAULTS}")
+    if first + len(sigma) - 1 > upto:
+        raise _bad(f"sigma runs to step {first + len(sigma) - 1}, beyond upto {upto}")
+    drops, delays = _grant_masks(b, first, sigma, links)
     return Grant(run_id=b[2], upto=upto, first=first, sigma=sigma, window=window, drops=drops, delays=delays)
 
 

@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # vectors are numpy arrays; the records need no numpy to be defined (--help stays light)
+    import numpy as np
 
 VERSION = 2
 """Protocol version: the first element of every payload (and the ``v2`` of every key, ``keys.ROOT``).
@@ -30,9 +32,11 @@ VERSION = 2
 
 MAX_WINDOW = 256
 """Upper bound on any grant window and leader block length (steps)."""
-MAX_GRANT_FAULTS = 32768
-"""Most fault rows (drops plus delays) one Grant carries, 512 kB at most: the clock grants fewer
-steps at once rather than send more, so a grant stays below the codec's payload limit."""
+DEFAULT_WINDOW = 64
+"""Grant window W when none is given: the rate stops rising beyond it (deploy/RUNTIME.md)."""
+MAX_GRANT_FAULT_BYTES = 1 << 18
+"""Most bytes of link masks one Grant carries (256 kB): the clock grants fewer steps at once
+rather than send more, so a grant stays below the codec's payload limit whatever the graphs."""
 MAX_STEPS = 10**9
 """Upper bound on any step number on the wire."""
 STARTUP_TIMEOUT = 60.0
@@ -136,12 +140,15 @@ class Grant:
     sigma: tuple[int, ...]
     window: int
     """W: the clock never grants more than W steps beyond the last complete one (1 = lock-step)."""
-    drops: tuple[tuple[int, int, int], ...] = ()
-    """Rows (k, j, i), sorted: the fault plan drops link j -> i (a link of graph sigma(k); j = 0 the
-    leader) at step k, for the steps of ``sigma``: i neither waits for nor uses w_j(k) (x0(k))."""
-    delays: tuple[tuple[int, int, int, int], ...] = ()
-    """Rows (k, j, i, d), sorted by (k, j, i): at step k, i uses w_j(k - d) (x0(k - d) for j = 0)
-    instead of w_j(k); 1 <= d <= min(k, MAX_DELAY). No link is both dropped and delayed."""
+    drops: tuple[int, ...] = ()
+    """Empty (no drop), or one mask per entry of ``sigma``: bit b of the mask of step k set = the
+    fault plan drops link b of graph sigma(k) at step k, links numbered as
+    ``fault_realization.graph_link_rows`` sorts them ((j, i): leader links [0, i] first): i
+    neither waits for nor uses w_j(k) (x0(k))."""
+    delays: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    """Empty (no delay), or one (mask, d) per entry of ``sigma``: at step k, i uses w_j(k - d[n])
+    (x0(k - d[n]) for j = 0) on link b, the n-th set bit of the mask; 1 <= d <= min(k, MAX_DELAY).
+    No link is both dropped and delayed."""
 
 
 @dataclass(frozen=True, slots=True)

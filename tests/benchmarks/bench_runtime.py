@@ -232,9 +232,9 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     base, faulty = medians[(t, r, False)], medians[(t, r, True)]
                     if base and faulty:
-                        print(f"N={n:<3} W={w or 'default'} {label}: {faulty:.0f} steps/s = {100 * faulty / base:.0f} % "
-                              f"of the fault-free {base:.0f} steps/s (target >= {100 * FAULT_RATE_TARGET:.0f} %)",
-                              flush=True)
+                        print(f"N={n:<3} W={w or 'default'} {label}: {faulty:.0f} steps/s = "
+                              f"{100 * faulty / base:.0f} % of the fault-free {base:.0f} steps/s "
+                              f"(target >= {100 * FAULT_RATE_TARGET:.0f} %)", flush=True)
         if a.helics:
             print(run_helics(ns, max(1, min(a.reps, 3))), flush=True)
     if a.json:
