@@ -229,6 +229,9 @@ def test_poscon_run_paper_reproduces_the_simulator(tmp_path, transport):
         shutil.rmtree(sockets, ignore_errors=True)
     assert cp.returncode == 0, cp.stderr
     assert "ok, steps 0..300" in cp.stdout and "steps/s" in cp.stdout
+    # the run looks failed (negative states): the summary says why, as `poscon simulate` does
+    assert "why: the published gains of followers 1, 2, 3, 4 violate the paper's hypotheses" in cp.stdout
+    assert "`poscon check paper`" in cp.stdout and "`paper-repaired`" in cp.stdout
     s = summary(out)
     assert s["runtime"]["transport"] == {"unix": "unixsock-stream", "tcp": "tcp"}[transport]
     assert s["status"] == "ok" and s["dropped"]["total"] == {}
@@ -251,6 +254,7 @@ def test_other_scenarios_reproduce_the_simulator(tmp_path, case):
             extra = ["--mode", "router"]
     cp, out, _ = launch(tmp_path, arg, "--steps", "150", "--seed", "5", *extra)
     assert cp.returncode == 0, cp.stderr
+    assert "why:" not in cp.stdout  # admissible gains: no hint
     assert summary(out)["status"] == "ok"
     assert len(set(np.load(out / "trajectory.npz")["sigma"].tolist())) > 1, "no switching happened"
     assert_exact(out, sc, seed=5)

@@ -385,8 +385,24 @@ def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
         from poscon.shared.record.summary import format_summary
 
         lines += ["", format_summary(s)]
+        hint = gains_hint(plan)
+        if hint:
+            lines.append(hint)
     lines.append(f"\nrun record: {plan.out}")
     print("\n".join(lines))
+
+
+def gains_hint(plan: RunPlan) -> str | None:
+    """The line that says why a run looks failed when its gains violate the hypotheses (the same
+    line as ``poscon simulate``'s), from the run's own design.json; None if they do not."""
+    from poscon.shared.model.gains import read_design
+    from poscon.shared.theory.checks import gains_hint as hint_for
+
+    try:
+        design = read_design(plan.out / "design.json", plan.sc)
+    except (OSError, ValueError):
+        return None
+    return hint_for(plan.sc, design)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
