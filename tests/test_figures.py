@@ -10,10 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from poscon.coordinator.viz import figure_job
-from poscon.coordinator.viz.figure_job import FigureJob
-from poscon.coordinator.viz.figures import (NAMES, WIDTH_PX, envelope, make_figures, negative_marks,
-                                            write_figures)
+from poscon.coordinator.viz.figures import (NAMES, WIDTH_PX, envelope, make_figures, negative_marks)
 from poscon.shared.model.load import load_scenario
 from poscon.shared.record.derived import POSITIVITY_TOL
 from poscon.shared.record.trajectory import FollowerTrace, Trajectory
@@ -135,42 +132,8 @@ def test_a_short_run_crosses_every_negative_entry():
     assert len(cross.get_xdata()) == n_neg and ax.get_title().endswith(f": {n_neg} negative entries")
 
 
-def test_the_helper_draws_the_same_files_as_in_process(tmp_path):
-    traj = long_trajectory(20_000)
-    with FigureJob(helper=True) as job:
-        assert job._proc is not None
-        got = job.write(traj, tmp_path / "job", title="t")
-    ref = write_figures(traj, tmp_path / "ref", title="t")
-    assert [p.name for p in got] == [p.name for p in ref] == [f"{n}.png" for n in NAMES]
-    for a, b in zip(got, ref):
-        assert a.read_bytes() == b.read_bytes(), a.name
-
-
-def test_a_helper_that_dies_is_replaced_by_in_process_drawing(tmp_path):
-    traj = long_trajectory(3000)
-    job = FigureJob(helper=True)
-    job._proc.kill()
-    paths = job.write(traj, tmp_path, title="t")
-    assert all(p.stat().st_size > 0 for p in paths) and len(paths) == len(NAMES)
-    paths = FigureJob(helper=False).write(traj, tmp_path / "none")
-    assert all(p.exists() for p in paths)
-
-
-def test_closing_an_unused_job_ends_its_helper():
-    job = FigureJob(helper=True)
-    proc = job._proc
-    job.close()
-    assert proc.poll() is not None
-    job.close()  # idempotent
-
-
-def test_split_gives_every_figure_to_exactly_one_process():
-    a, b = figure_job.split(NAMES)
-    assert a + b == NAMES and len(a) - len(b) in (0, 1)
-
-
 def test_matplotlib_is_loaded_only_when_a_figure_is_made():
-    code = ("import json, sys; import poscon.coordinator.viz.figures, poscon.coordinator.viz.figure_job; "
+    code = ("import json, sys; import poscon.coordinator.viz.figures; "
             "print(json.dumps(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'scipy')))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

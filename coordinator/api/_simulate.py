@@ -9,7 +9,6 @@ from poscon import _faults, _inputs
 from poscon._trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from poscon.coordinator.viz.figure_job import FigureJob
     from poscon.shared.model.gains import Design
     from poscon.shared.model.scenario import Scenario
 
@@ -41,27 +40,16 @@ def simulate(scenario: "Scenario | str | Path", *, steps: int | None = None, see
     T = sc.steps if steps is None else steps
     plan = _faults.chosen(sc, faults, faults_from)
     real = _faults.realization(sc, switching_signal(sc, T, seed), seed, plan, faults_from)
-    job = None
-    if out is not None and figures:
-        from poscon.coordinator.viz.figure_job import FigureJob
-
-        job = FigureJob()  # a helper imports matplotlib while the loop runs (when a core is free)
-    try:
-        rec = run_loop(sc, d, steps=T, seed=seed, progress=progress, faults=real)
-        # the scenario as run, so that its record (scenario.toml) runs the same again
-        as_run = sc.with_changes(steps=T, seed=sc.seed if seed is None else seed, faults=plan)
-        traj = Trajectory.of(rec, scenario=as_run, design=d)
-        return traj if out is None else write(traj, Path(out), figures=figures, job=job)
-    finally:
-        if job is not None:
-            job.close()
+    rec = run_loop(sc, d, steps=T, seed=seed, progress=progress, faults=real)
+    # the scenario as run, so that its record (scenario.toml) runs the same again
+    as_run = sc.with_changes(steps=T, seed=sc.seed if seed is None else seed, faults=plan)
+    traj = Trajectory.of(rec, scenario=as_run, design=d)
+    return traj if out is None else write(traj, Path(out), figures=figures)
 
 
-def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None = None,
-          job: "FigureJob | None" = None) -> Trajectory:
+def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None = None) -> Trajectory:
     """Write ``traj`` (of an in-process run: scenario and design known) as a run directory; returns
-    it with ``run_dir`` and ``record`` (the summary written) set. ``job``: a ``FigureJob`` started
-    earlier draws the figures (matplotlib's import overlapped with the run)."""
+    it with ``run_dir`` and ``record`` (the summary written) set."""
     from poscon.shared.record.rundir import write_run_dir
 
     sc, d = traj.scenario, traj.design
@@ -70,11 +58,7 @@ def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None =
     summary = write_run_dir(out, sc, d, traj, extra_summary={"kind": "simulate", "seed": sc.seed,
                                                              **traj._faults_summary()})
     if figures:
-        name = sc.name if title is None else title
-        if job is not None:
-            job.write(traj, out / "figures", title=name)
-        else:
-            from poscon.coordinator.viz.figures import write_figures
+        from poscon.coordinator.viz.figures import write_figures
 
-            write_figures(traj, out / "figures", title=name)
+        write_figures(traj, out / "figures", title=sc.name if title is None else title)
     return Trajectory.of(traj, scenario=sc, design=d, run_dir=out, record=summary)

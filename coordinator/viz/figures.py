@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -157,8 +157,7 @@ def _log_y(ax: "Axes") -> None:
 
 
 def blank_figure(name: str) -> tuple["Figure", "Axes"]:
-    """The empty figure ``name`` on an Agg canvas: axes, scale, and the tick objects made (what a
-    helper process prepares before the data exists: ``figure_job``)."""
+    """The empty figure ``name`` on an Agg canvas: axes, scale, and the tick objects made."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -226,18 +225,17 @@ def _drawers(traj: Trajectory, title: str, fid: int) -> dict[str, Callable[["Axe
             "plant_state": plant_state, "outputs": outputs, "min_state": min_state}
 
 
-def make_figures(traj: Trajectory, title: str = "", focus: int | None = None, names: tuple[str, ...] = NAMES,
-                 blanks: Mapping[str, tuple["Figure", "Axes"]] | None = None) -> dict[str, "Figure"]:
+def make_figures(traj: Trajectory, title: str = "", focus: int | None = None,
+                 names: tuple[str, ...] = NAMES) -> dict[str, "Figure"]:
     """The figures by name (in ``names`` order), as matplotlib Figures. ``focus``: the follower whose
-    w and x are plotted (default 2 as in the paper, else the first). ``blanks``: figures from
-    :func:`blank_figure` to draw into (made here when absent)."""
+    w and x are plotted (default 2 as in the paper, else the first)."""
     unknown = [n for n in names if n not in NAMES]
     if unknown:
         raise ValueError(f"unknown figure {unknown[0]!r} (figures: {', '.join(NAMES)})")
     draw = _drawers(traj, title, _focus(traj, focus))
     out = {}
     for name in names:
-        fig, ax = blanks[name] if blanks is not None and name in blanks else blank_figure(name)
+        fig, ax = blank_figure(name)
         draw[name](ax)
         ax.legend(fontsize=8)
         out[name] = fig
@@ -253,15 +251,13 @@ def save_figure(fig: "Figure", path: Path) -> None:
 
 
 def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None,
-                  names: tuple[str, ...] = NAMES,
-                  blanks: Mapping[str, tuple["Figure", "Axes"]] | None = None) -> list[Path]:
-    """Write the figures ``names`` into ``out_dir`` (created) as ``<name>.png``; returns the paths.
-    (``figure_job.FigureJob`` draws the same files in helper processes.)"""
+                  names: tuple[str, ...] = NAMES) -> list[Path]:
+    """Write the figures ``names`` into ``out_dir`` (created) as ``<name>.png``; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
     for name in names:
-        fig = make_figures(traj, title, focus, names=(name,), blanks=blanks)[name]
+        fig = make_figures(traj, title, focus, names=(name,))[name]
         p = out / f"{name}.png"
         save_figure(fig, p)
         paths.append(p)
