@@ -209,8 +209,9 @@ class FollowerAgent(AgentBase):
                 self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, late)
 
     def _forget_sigma(self, before: int) -> None:
-        for s in range(self.sigma_floor, before):
-            self.links_at.pop(s, None)
+        if self.links_at:
+            for s in range(self.sigma_floor, before):
+                self.links_at.pop(s, None)
         super()._forget_sigma(before)
 
     def _on_grant_locked(self) -> None:
@@ -238,7 +239,7 @@ class FollowerAgent(AgentBase):
                 vals = self._gather(sl)
                 if vals is None:
                     break
-                self._advance(k, p, sl.nb, vals)
+                self._advance(k, p, sl.nb, vals, sl)
                 continue
             box = self.inbox.get(k, _EMPTY)
             lead = self.lead.get(k)
@@ -248,7 +249,7 @@ class FollowerAgent(AgentBase):
                 if key not in box:
                     break
             else:
-                self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb])
+                self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb], sl)
                 continue
             break  # a neighbour's w(k) is still missing
         if self.nrec and (self.nrec >= self.flush_every or self.k > self.upto or self.k >= self.T):
@@ -300,28 +301,27 @@ class FollowerAgent(AgentBase):
                 vals.append(v)
         return vals
 
-    def _sort_out(self, k: int, p: int) -> None:
+    def _sort_out(self, k: int, p: int, sl: StepLinks | None) -> None:
         """Count what step k's box holds that it does not use: states that arrived before sigma(k)
         (and its faults) were known."""
         box = self.inbox.get(k)
         if not box:
             return
-        sl = self.links_at.get(k) if self.links_at else None
-        wrong = None
+        wrong = []
         for key in box:
             if key[1] != p:
                 self.drops.add("not_neighbour")
-                wrong = [key] if wrong is None else wrong + [key]
+                wrong.append(key)
             elif sl is not None and key[0] in sl.cut:
                 self.drops.add("link_dropped")
-        for key in wrong or ():
+        for key in wrong:
             del box[key]  # never read: a delayed read asks for (j, sigma(k))
 
-    def _advance(self, k: int, p: int, nb: tuple[int, ...], vals: list[np.ndarray]) -> None:
+    def _advance(self, k: int, p: int, nb: tuple[int, ...], vals: list[np.ndarray], sl: StepLinks | None) -> None:
         """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1), from
         the rows ``vals`` of the neighbours ``nb``. w(k+1) is sent as soon as it exists, before
-        the plant update (``on_w``)."""
-        self._sort_out(k, p)
+        the plant update (``on_w``). ``sl``: the step's links when a grant changed them."""
+        self._sort_out(k, p, sl)
         self.inbox.pop(k - self.keep, None)
         self.lead.pop(k - self.keep, None)
         self._forget_sigma(k + 1 - MAX_WINDOW)

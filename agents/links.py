@@ -66,7 +66,7 @@ def own_faults(g: Grant, own: Sequence[OwnLinks], floor: int) -> dict[int, tuple
         dmask, ds = g.delays[s] if g.delays else (0, ())
         if k < floor or not (cut or dmask & o.mask):
             continue
-        late = {o.sender[b]: d for b, d in zip(bits(dmask), ds) if b in o.sender}
+        late = {o.sender[b]: d for b, d in zip(bits(dmask), ds) if b in o.sender} if dmask & o.mask else {}
         out[k] = ([o.sender[b] for b in bits(cut)], late)
     return out
 

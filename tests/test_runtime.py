@@ -32,7 +32,8 @@ from poscon.shared.record.trajectory import load_trajectory
 from poscon.shared.model.dump import dumps_scenario
 from poscon.shared.model.load import load_scenario
 from poscon.shared.sim.simulator import simulate
-from tests.benchmarks.bench_runtime import FOLLOWER_PEAK_RSS_TARGET_MB, FOLLOWER_PSS_TARGET_MB
+from tests.benchmarks.bench_runtime import (FOLLOWER_ANON_TARGET_MB, FOLLOWER_PEAK_RSS_TARGET_MB,
+                                            FOLLOWER_PSS_TARGET_MB)
 from tests.conftest import hand_design
 
 pytestmark = pytest.mark.slow
@@ -376,7 +377,7 @@ def test_forged_messages_are_dropped_counted_and_never_used(tmp_path):
         assert probe["rc"] == 0 and probe["heavy"] == [], probe
         if batch_allowed():  # --sched batch, the default
             assert probe["sched"] == os.SCHED_BATCH, probe
-        assert probe["pss_mb"] <= FOLLOWER_PSS_TARGET_MB, probe
+        assert probe["pss_mb"] <= FOLLOWER_PSS_TARGET_MB and probe["anon_mb"] <= FOLLOWER_ANON_TARGET_MB, probe
         assert probe["peak_rss_mb"] <= FOLLOWER_PEAK_RSS_TARGET_MB, probe  # VmHWM (ru_maxrss would count pytest's image)
         clock_probe = json.loads(run.clock.stdout.read().decode().strip().splitlines()[-1])
         assert clock_probe["rc"] == 0 and "rerun" not in clock_probe["heavy"], clock_probe

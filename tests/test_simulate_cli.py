@@ -87,7 +87,7 @@ def test_montecarlo_counts_negative_runs(tmp_path):
 
 
 def test_montecarlo_is_deterministic_and_parallel_equals_serial(tmp_path):
-    from poscon.coordinator.commands.montecarlo import montecarlo
+    from poscon._montecarlo import study as montecarlo
     from poscon.shared.theory.design import resolve_design
     from poscon.shared.model.load import load_scenario
 

@@ -21,7 +21,6 @@ from poscon.shared.errors import ScenarioError
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from poscon.shared.model.fault_realization import FaultRealization
     from poscon.shared.model.gains import Design
     from poscon.shared.model.scenario import Scenario
 
@@ -37,13 +36,14 @@ def _chunk(args: tuple[str, dict, list[int], int, bool]) -> list[dict[str, Any]]
     from poscon.shared.model.gains import design_from_dict
     from poscon.shared.model.load import loads_scenario
     from poscon.shared.record.summary import summarize
+    from poscon.shared.model.fault_realization import realize_scenario
     from poscon.shared.sim.simulator import simulate
 
     sc = loads_scenario(scenario_text, "montecarlo")
     design = design_from_dict(design_dict, sc)
     out = []
     for s in seeds:
-        traj = simulate(sc, design, steps=steps, seed=s, faults=_realized(sc, steps, s))
+        traj = simulate(sc, design, steps=steps, seed=s, faults=realize_scenario(sc, steps, s))
         summ = summarize(traj)
         rec = {"seed": s, "followers": {fid: {"min_state": f["min_state"], "negative": f["first_negative_step"]
                                               is not None, "convergence_step": f["convergence_step"]}
@@ -66,16 +66,6 @@ def _sweep_record(traj: Any, summ: Mapping[str, Any], sc: "Scenario", design: "D
             "certified": b["certified"], "measured": b["measured"], "bound": b.get("bound"),
             "log10_bound": b.get("log10_bound"), "within_bound": b.get("within_bound"),
             "reasons": b.get("reasons", [])}
-
-
-def _realized(sc: "Scenario", steps: int, seed: int) -> "FaultRealization | None":
-    """Run ``seed``'s draw of the scenario's fault plan (None without one)."""
-    if sc.faults is None:
-        return None
-    from poscon.shared.model.fault_realization import realize
-    from poscon.shared.model.seeded import switching_signal
-
-    return realize(sc.faults, sc, switching_signal(sc, steps, seed), seed)
 
 
 def _fixed(sc: "Scenario", T: int) -> "Scenario":

@@ -252,7 +252,7 @@ def point(value: float | int, runs: Sequence[Mapping[str, Any]], study: Mapping[
 
     steps = [r["convergence_step"] for r in runs]
     settled = np.array([s for s in steps if s is not None], dtype=float)
-    mins = np.array([min(f["min_state"] for f in r["followers"].values()) for r in runs], dtype=float)
+    mins = np.asarray(study["min_state_per_run"], dtype=float)  # the same runs, in the same order
     worst = int(np.argmin(mins))
     return {
         "value": value,

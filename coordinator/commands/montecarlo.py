@@ -15,20 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 from poscon._inputs import named_as
 
 FLAGS = {"runs": "--runs", "seed": "--seed", "steps": "--steps", "workers": "--workers", "sweep": "--sweep"}
 """API argument -> the flag that sets it, for error messages."""
-
-
-def montecarlo(sc, design, runs: int, seed: int, steps: int | None = None, workers: int | None = None,
-               progress=None) -> dict[str, Any]:
-    """The study's ``montecarlo.json`` content for a loaded scenario and its design."""
-    from poscon._montecarlo import study
-
-    return study(sc, design, runs, seed, steps, workers, progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

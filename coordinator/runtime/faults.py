@@ -61,7 +61,6 @@ class PlannedFaults:
             raise ScenarioError("faults", "absent followers (crash) are not supported by the distributed "
                                           "runtime yet")
         self.real = real
-        self.delay_pos = _positions(real)
         # a step's masks take at most this many bytes (drops, delays and one byte per delay)
         widest = max((len(L) + 7) // 8 for L in real.links) if real.links else 0
         busiest = int(np.max(np.diff(real.delay_offsets), initial=0))
@@ -84,21 +83,9 @@ class PlannedFaults:
         at = (r.delay_offsets[first:last + 2] - r.delay_offsets[first]).tolist()
         if at[-1]:
             rows = slice(r.delay_offsets[first], r.delay_offsets[last + 1])
-            pos, d = self.delay_pos[rows].tolist(), r.delays[rows, 3].tolist()
+            pos, d = r.delay_pos[rows].tolist(), r.delays[rows, 3].tolist()
             delays = tuple(_delay_mask(pos[a:z], d[a:z]) for a, z in zip(at, at[1:]))
         return drops, delays
-
-
-def _positions(real: FaultRealization) -> np.ndarray:
-    """(E,) where the link of each delay row sits in links[sigma[k]] (its bit)."""
-    e = real.delays
-    out = np.zeros(len(e), dtype=np.int64)
-    for p, L in enumerate(real.links):
-        sel = np.flatnonzero(real.sigma[e[:, 0]] == p) if len(e) else []
-        if len(sel):
-            base = int(L.max()) + 1
-            out[sel] = np.searchsorted(L[:, 0] * base + L[:, 1], e[sel, 1] * base + e[sel, 2])
-    return out
 
 
 def _delay_mask(pos: list[int], d: list[int]) -> tuple[int, tuple[int, ...]]:

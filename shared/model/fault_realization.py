@@ -81,6 +81,8 @@ class FaultRealization:
     """(T + 1,) the drops of step k are rows drop_offsets[k]:drop_offsets[k + 1]."""
     delays: np.ndarray
     """(E, 4) rows [k, j, i, d]."""
+    delay_pos: np.ndarray
+    """(E,) where each delay's link sits in links[sigma[k]] (its bit in a grant's mask)."""
     delay_offsets: np.ndarray
     """(T + 1,) the delays of step k are rows delay_offsets[k]:delay_offsets[k + 1]."""
     absent: np.ndarray
@@ -217,8 +219,10 @@ def _assemble(sc: Scenario, sigma: np.ndarray, drops: np.ndarray, delays: np.nda
     drops = _check_rows(f"{source}: fault_drops", drops, 3, T, base)
     delays = _check_rows(f"{source}: fault_delays", delays, 4, T, base)
     absent = _check_absent(f"{source}: fault_absent", absent, sc, T)
+    pos = {name: _positions(rows, sigma, links, base) for name, rows in (("fault_drops", drops),
+                                                                           ("fault_delays", delays))}
     for name, rows in (("fault_drops", drops), ("fault_delays", delays)):
-        bad = np.flatnonzero(_positions(rows, sigma, links, base) < 0)
+        bad = np.flatnonzero(pos[name] < 0)
         if len(bad):
             k, j, i = rows[bad[0], :3].tolist()
             raise ScenarioError(f"{source}: {name}", f"row {bad[0]} {rows[bad[0]].tolist()}: the link {j} -> {i} "
@@ -236,9 +240,10 @@ def _assemble(sc: Scenario, sigma: np.ndarray, drops: np.ndarray, delays: np.nda
     steps = np.arange(T + 1)
     return FaultRealization(
         sigma=_frozen_int(sigma, 1).ravel(), links=tuple(_frozen_int(L, 2) for L in links),
-        drops=_frozen_int(drops, 3), drop_pos=_frozen_int(_positions(drops, sigma, links, base), 1).ravel(),
+        drops=_frozen_int(drops, 3), drop_pos=_frozen_int(pos["fault_drops"], 1).ravel(),
         drop_offsets=_frozen_int(np.searchsorted(drops[:, 0], steps), 1).ravel(),
-        delays=_frozen_int(delays, 4), delay_offsets=_frozen_int(np.searchsorted(delays[:, 0], steps), 1).ravel(),
+        delays=_frozen_int(delays, 4), delay_pos=_frozen_int(pos["fault_delays"], 1).ravel(),
+        delay_offsets=_frozen_int(np.searchsorted(delays[:, 0], steps), 1).ravel(),
         absent=_frozen_int(absent, 3))
 
 

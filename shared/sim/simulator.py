@@ -173,17 +173,15 @@ class _Faulty:
         self.real, self.N = real, sc.N
         axis = {fid: r for r, fid in enumerate(st.order)}
         row = {0: 0} | {fid: r + 1 for fid, r in axis.items()}
-        self.base = max(sc.ids) + 1
         # per graph, links in realization order (sorted by (j, i)) and a permutation into
         # neighbours order (by receiver, senders ascending): a stable sort by receiver
-        self.order, self.recv, self.send, self.codes = [], [], [], []
+        self.order, self.recv, self.send = [], [], []
         for L in real.links:
             recv = np.array([axis[i] for i in L[:, 1].tolist()], dtype=np.int64)
             by_recv = np.argsort(recv, kind="stable")
             self.order.append(by_recv)
             self.recv.append(recv[by_recv])
             self.send.append(np.array([row[j] for j in L[by_recv, 0].tolist()], dtype=np.int64))
-            self.codes.append(L[:, 0] * self.base + L[:, 1])
         self.where = {fid: (gi, j, g.rows.start + j) for gi, g in enumerate(st.groups)
                       for j, fid in enumerate(g.ids)}
         active = (np.diff(real.drop_offsets) > 0) | (np.diff(real.delay_offsets) > 0)
@@ -227,12 +225,11 @@ class _Faulty:
         kt = self._table(p, k)
         t = kt.table
         gathered = everyone.take(t.flat, axis=0)
-        delayed = self.real.delayed(k)
-        if len(delayed):
-            pos = np.searchsorted(self.codes[p], delayed[:, 0] * self.base + delayed[:, 1])
+        rows = slice(self.real.delay_offsets[k], self.real.delay_offsets[k + 1])
+        if rows.stop > rows.start:
             # the sender's row of each delayed link, read d steps back
-            at = kt.flat_of_link[pos]
-            gathered[at] = self.ring[(k - delayed[:, 2]) % len(self.ring), t.flat[at]]
+            at = kt.flat_of_link[self.real.delay_pos[rows]]
+            gathered[at] = self.ring[(k - self.real.delays[rows, 3]) % len(self.ring), t.flat[at]]
         return t, t.split(gathered)
 
     def absent(self, k: int) -> list[tuple[int, int, int]]:
@@ -296,9 +293,10 @@ def simulate(sc: Scenario, design: Design, steps: int | None = None, seed: int |
                 ETA[gi][k] = st.eta[gi]
             if k < T:
                 U[gi][k] = st.u[gi]
-        if st.faults is not None and k < T:
-            for gi, j, _ in st.faults.absent(k):
-                U[gi][k, j] = np.nan  # absent: no input applied
+    if st.faults is not None:  # an absent follower applies no input
+        for i, start, stop in st.faults.real.absent.tolist():
+            gi, j, _ = st.faults.where[i]
+            U[gi][start:min(stop, T), j] = np.nan
     y0 = derived.leader_output(sc.leader.C, X0)
     followers: dict[int, FollowerTrace] = {}
     row = {fid: r for r, fid in enumerate(st.order)}

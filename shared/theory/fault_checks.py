@@ -29,7 +29,7 @@ from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import initial_states, switching_signal
 from poscon.shared.theory.bounds import (DropPositivity, ErrorBound, NotCertified, certify, drop_positivity,
                                          observer_error_norm, within_bound)
-from poscon.shared.theory.checks import CheckResult
+from poscon.shared.theory.checks import CheckResult, _num
 from poscon.shared.theory.lyapunov import assumption1
 
 PER_STEP_WORK = 1e9
@@ -127,10 +127,6 @@ class _Recorded(Protocol):
     x0: np.ndarray
     followers: dict[int, Any]
     faults: dict[str, np.ndarray] | None
-
-
-def _num(v: float | None) -> float | None:
-    return None if v is None or not math.isfinite(v) else float(v)
 
 
 def _positivity_json(v: DropPositivity) -> dict[str, Any]:

@@ -183,7 +183,6 @@ class Report:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
-Message = ObserverState | RecordBlock | LeaderBlock | Grant | End | Ready | Report
 
 
 # Reasons a message is dropped (the counter keys of summary.json "dropped").

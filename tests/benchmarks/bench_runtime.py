@@ -46,8 +46,13 @@ FAULT_RATE_TARGET = 0.9
 STARTUP_TARGETS = {5: 3.0, 50: 15.0}
 FOLLOWER_PEAK_RSS_TARGET_MB = 70
 """A follower's peak resident set (VmHWM), shared libraries' pages included (tests/test_runtime.py)."""
-FOLLOWER_PSS_TARGET_MB = 30
-"""A follower's proportional set size: its share of the pages it maps (tests/test_runtime.py)."""
+FOLLOWER_PSS_TARGET_MB = 40
+"""A follower's proportional set size, its share of the pages it maps (tests/test_runtime.py). It
+depends on how many processes share the libraries' pages: 23-26 MB in a 7-process run among other
+runs, 35 MB once with nothing else running (Dec 16), so the bound on the process's own memory is
+FOLLOWER_ANON_TARGET_MB."""
+FOLLOWER_ANON_TARGET_MB = 30
+"""A follower's private anonymous memory (RssAnon): its own heap and stacks, ~21 MB measured."""
 DEFAULT_STEPS = {5: 20000, 20: 5000, 50: 2000}
 REPO = Path(__file__).resolve().parents[2]
 HELICS = Path(os.environ.get("HELICS_BENCH") or REPO.parent / "shared" / "bench" / "helics" / "run.sh")
