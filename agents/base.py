@@ -46,6 +46,10 @@ class AgentBase:
     """The number of links of each graph: the width of the grants' link masks."""
     peers: frozenset[int]
     """Agents whose tokens must be seen before Ready (those we publish to or receive from)."""
+    digest: tuple[tuple[str, str], ...] = ()
+    """The experiment digest our Ready carries (``model.digest``), set by the subclass."""
+    rejoining = False
+    """A follower restarted after its crash: its Ready says so, and it waits for the clock's Rejoin."""
 
     def __init__(self, bus: Bus, run_id: str, T: int, deadline: float, *, time: TimeSource = SYSTEM_TIME) -> None:
         self.bus, self.run_id, self.T, self.deadline, self.time = bus, run_id, T, deadline, time
@@ -57,6 +61,8 @@ class AgentBase:
         self.clock_seen = False
         self.ready_sent = False
         self.upto = -1
+        self.grant_first = 0
+        """``first`` of the latest grant: every step before it is complete at the clock."""
         self.window = MAX_WINDOW
         self.sigma: dict[int, int] = {}
         """step -> graph, for the open steps and the last MAX_WINDOW ones (``_forget_sigma``)."""
@@ -108,18 +114,23 @@ class AgentBase:
                 self.present.discard(who)
             if not self.ready_sent and self.clock_present and self.peers <= self.present:
                 self.ready_sent = True
-                self.ready_pub.put(codec.encode(Ready(run_id=self.run_id, sender=self.agent_id, pid=os.getpid())))
+                self.ready_pub.put(codec.encode(Ready(run_id=self.run_id, sender=self.agent_id, pid=os.getpid(),
+                                                      digest=self.digest, rejoin=self.rejoining)))
 
     def _on_grant(self, payload: bytes) -> None:
         g = codec.decode_or_drop(self.drops, codec.decode_grant, payload, self.run_id, self.n_graphs, self.link_counts)
         if g is None:
             return
         with self.lock:
+            if g.first < self.grant_first:
+                self.drops.add("wrong_step")  # an earlier grant again: a replay (the clock's only move on)
+                return
             self._take_faults(g)
             self.last_heard = self.time.monotonic()
             if self.started_at is None:
                 self.started_at = self.last_heard
             self.window = g.window
+            self.grant_first = max(self.grant_first, g.first)
             if self.needs_sigma:
                 floor = self.sigma_floor
                 for j, p in enumerate(g.sigma):
@@ -152,7 +163,7 @@ class AgentBase:
 
     def wait(self, stop: threading.Event) -> int:
         """Block until End, the clock's disappearance, a failure, a signal or a timeout."""
-        period = min(WAIT_PERIOD, self.deadline / 4)
+        period = min(WAIT_PERIOD, self.deadline / 4, self.poll_period)
         silence = clock_silence_limit(self.deadline)
         while True:
             self.time.wait(self.wake, period)
@@ -176,6 +187,12 @@ class AgentBase:
             if self.clock_seen and not self.clock_present:
                 raise RunError(f"{self.name}: the clock left the run (liveliness token deleted) "
                                f"at step {self.last_step}", agent="clock", step=self.last_step)
+            if not self.clock_seen and now - self.last_heard > AGENT_STARTUP_TIMEOUT:
+                missing = sorted(self.peers - self.present)
+                raise RunError(f"{self.name}: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its "
+                               "liveliness token never seen: check --connect, and that the clock listens there)"
+                               + (f"; agents not seen either: {', '.join(map(str, missing))}" if missing else ""),
+                               agent="clock", step=-1)
             if self.started_at is None and now - self.last_heard > AGENT_STARTUP_TIMEOUT:
                 raise RunError(f"{self.name}: no grant from the clock within {AGENT_STARTUP_TIMEOUT:g} s",
                                agent="clock", step=-1)
@@ -183,6 +200,9 @@ class AgentBase:
                 raise RunError(f"{self.name}: no word from the clock for {now - self.last_heard:.1f} s "
                                f"(deadline {self.deadline:g} s) at step {self.last_step}",
                                agent="clock", step=self.last_step)
+
+    poll_period = WAIT_PERIOD
+    """Longest wait of the main loop a subclass needs (a follower under --link-timeout: a quarter of it)."""
 
     def idle(self) -> None:
         """Hook for the main loop between waits."""

@@ -19,6 +19,16 @@ delays (``delays=True``) subscribes to every graph's key of each possible neighb
 states of the last ``MAX_DELAY`` steps, since w_j(k - d) went out under graph sigma(k - d); the
 states it hears there that no step needs are let go uncounted (they are no fault).
 
+Faults it carries out itself (the launcher passes them from the plan): ``crash_at`` -- at such a
+step k it files row k (its held state), sends w(k) to nobody (its links are dropped from k on),
+waits until the clock's grants show step k complete, and kills itself with SIGKILL; restarted with
+``rejoin``, it waits for the clock's ``Rejoin`` and resumes at the step it names from the held
+state. ``freeze_at`` -- at step k, after filing row k, it stops itself (SIGSTOP) and a child
+process continues it (SIGCONT) after the given seconds. ``link_timeout`` -- a neighbour state
+still missing that many seconds after step k could use it is given up: the step goes on
+without that link (a_ij(k) = 0), the loss goes to the clock with the next record rows, and the
+state, if it comes later, is counted "late".
+
 Where it decides which neighbours to read: ``_accept`` (what a received state may be used for)
 and ``_pump`` (which states step k needs). Anything else that arrives is dropped and counted per
 reason (``messages.DROP_REASONS``; a state on a link the plan drops at its step is
@@ -29,11 +39,16 @@ received the message: no thread hand-off.
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+
 import numpy as np
 
 from poscon.agents.base import AgentBase
 from poscon.agents.links import StepLinks, link_counts, links_for, own_faults, own_links
 from poscon.shared.errors import ProtocolError, RunError
+from poscon.shared.model.digest import experiment_digest
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.model.gains import FollowerGains
 from poscon.shared.model.graphs import neighbours, out_neighbours, possible_neighbours
@@ -44,9 +59,11 @@ from poscon.shared.sim import laws
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_WINDOW, Grant, RecordBlock
+from poscon.shared.wire.messages import MAX_LOST, MAX_WINDOW, VERSION, Grant, RecordBlock
 
 _EMPTY: dict = {}
+HEARD_STEPS = 64
+"""Steps a follower remembers the states it heard, to tell a duplicate from a forgery."""
 
 
 class FollowerAgent(AgentBase):
@@ -56,6 +73,8 @@ class FollowerAgent(AgentBase):
 
     def __init__(self, sc: Scenario, gains: FollowerGains, mu: float, fid: int, bus: Bus, run_id: str,
                  T: int, seed: int | None, deadline: float, *, delays: bool = False,
+                 link_timeout: float | None = None, crash_at: tuple[int, ...] = (),
+                 freeze_at: tuple[tuple[int, float], ...] = (), rejoin: bool = False,
                  time: TimeSource = SYSTEM_TIME) -> None:
         super().__init__(bus, run_id, T, deadline, time=time)
         f = sc.follower(fid)
@@ -95,6 +114,9 @@ class FollowerAgent(AgentBase):
         """The shared ``StepLinks`` of steps with drops only (``links.links_for``)."""
         self.inbox: dict[int, dict[tuple[int, int], np.ndarray]] = {}
         """step -> {(sender, graph of its key): w (1, n0)}."""
+        self.heard: dict[int, dict[int, np.ndarray]] = {}
+        """step -> {sender: the first w heard}, for the last HEARD_STEPS steps: a second, different
+        state of one sender and step is a forgery (``_second_copy``)."""
         self.lead: dict[int, np.ndarray] = {}
         """step -> x0(step), from the leader's blocks."""
         self.rows = np.empty((MAX_WINDOW, self.shapes.row_width(fid)))
@@ -104,6 +126,23 @@ class FollowerAgent(AgentBase):
         self.flushed_at = -1
         self.sent = -1
         """Last step whose w has been sent."""
+        self.digest = experiment_digest(sc, steps=T, seed=seed, run_id=run_id, protocol=VERSION, gains=gains, mu=mu)
+        self.link_timeout = link_timeout
+        if link_timeout is not None:
+            self.poll_period = link_timeout / 4
+        self.blocked: tuple[int, float] | None = None
+        """(k, since when) while step k waits for a neighbour state (``--link-timeout`` only)."""
+        self.lost_at: dict[int, frozenset[int]] = {}
+        """step -> the in-neighbours given up on at that step."""
+        self.lost: list[tuple[int, int]] = []
+        """(k, j) given up on and not yet sent to the clock."""
+        self.crash_at = frozenset(crash_at)
+        self.freeze_at = dict(freeze_at)
+        self.dying: int | None = None
+        """The crash step once its row is filed: the process waits for the clock to have it, then dies."""
+        self.rejoining = rejoin
+        self.told_wait = -1
+        """The step whose waits we last reported to the clock (``idle``)."""
 
     def _declare(self) -> None:
         rid, fid = self.run_id, self.agent_id
@@ -117,7 +156,32 @@ class FollowerAgent(AgentBase):
                     self.bus.subscribe(keys.observer(rid, j, p), self._make_on_obs(j, p))
         if keys.LEADER_ID in self.possible:
             self.bus.subscribe(keys.leader(rid), self._on_leader)
+        if self.rejoining:
+            self.bus.subscribe(keys.rejoin(rid, fid), self._on_rejoin)
 
+    def _on_rejoin(self, payload: bytes) -> None:
+        """Resume at the clock's step from the held state of our crash (w, x, eta of its row)."""
+        m = codec.decode_or_drop(self.drops, codec.decode_rejoin, payload, self.shapes, self.run_id, self.agent_id)
+        if m is None:
+            return
+        with self.lock:
+            if not self.rejoining:
+                self.drops.add("duplicate")
+                return
+            sl = self.shapes.row_slices(self.agent_id)
+            self.w, self.x = m.row[sl.w][None].copy(), m.row[sl.x][None].copy()
+            if self.of:
+                self.eta = m.row[sl.eta][None].copy()
+            self.k = self.last_step = m.step
+            self.sent = m.step - 1
+            self.published = False
+            self.nrec = 0
+            for box in (self.inbox, self.lead):
+                for s in [s for s in box if s < m.step - self.keep]:
+                    del box[s]
+            self._forget_sigma(m.step - MAX_WINDOW)
+            self.rejoining = False
+            self._pump()
     def _make_on_obs(self, j: int, p: int):
         shapes, rid, lock, drops, decode = self.shapes, self.run_id, self.lock, self.drops, codec.decode_observer
 
@@ -139,8 +203,14 @@ class FollowerAgent(AgentBase):
         if b is None:
             return
         with self.lock:
+            if b.first + len(b.x0) <= self.k - self.keep - MAX_WINDOW:
+                self.drops.add("wrong_step")  # older than any block the leader sends a run like ours
+                return
             took = False
             for s, row in zip(b.steps, b.x0):
+                if s > self.k + self.window:
+                    self.drops.add("wrong_step")  # beyond any grant: the leader never sends that far
+                    return
                 if self.k - self.keep <= s < self.T and s not in self.lead:
                     self.lead[s] = row
                     took = True
@@ -160,6 +230,12 @@ class FollowerAgent(AgentBase):
         return (j, s) in sl.reads if sl.reads is not None else j in sl.nb
 
     def _accept(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
+        if self.lost_at and s < self.k and j in self.lost_at.get(s, ()):
+            self.drops.add("late")  # we went on without it (--link-timeout)
+            return False
+        return self._file_state(j, p, s, w)
+
+    def _file_state(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
         """File w_j(s), sent for graph p, while a step may use it; else count why not. A state of
         a passed step on a link the plan dropped there is "link_dropped" (kept under delays: a
         later step may read it); one heard only for delays that no step needs is let go uncounted.
@@ -177,23 +253,49 @@ class FollowerAgent(AgentBase):
             return False
         box = self.inbox.get(s)
         if box is not None and (j, p) in box:
-            self.drops.add("duplicate")
+            self._second_copy(j, s, w)
             return False
         if s < self.k:  # its step has been taken
             old = s < self.k - self.keep  # and no later step reads it (its box is gone)
             if self._cut(j, s):
                 self.drops.add("link_dropped")  # the step went on without it, as planned
             elif old and self._read_at(j, p, s):
-                self.drops.add("duplicate")  # the step waited for this state: a second copy
+                self._second_copy(j, s, w)  # the step waited for this state: a second copy
             if old:
                 return False
         if box is None:
             box = self.inbox[s] = {}
         box[(j, p)] = w
+        heard = self.heard.get(s)
+        if heard is None:
+            heard = self.heard[s] = {}
+        heard[j] = w
         return True
 
+    def _second_copy(self, j: int, s: int, w: np.ndarray) -> None:
+        """A second state of follower j for step s: a duplicate if it is the same, else one of
+        the two is not j's -- someone else published on j's key (no ``--secure``). We may have
+        used either, so the run cannot be trusted: the follower fails, naming both. Lock held."""
+        first = self.heard.get(s, _EMPTY).get(j)
+        if first is None or np.array_equal(first, w):
+            self.drops.add("duplicate")
+            return
+        self.drops.add("forged")
+        self._fail(RunError(f"{self.name}: two different states of follower {j} for step {s} arrived on its key: "
+                            "one was published by someone else (without --secure anyone on the network can); "
+                            "the run's values cannot be trusted", agent=self.name, step=s))
+
     def _take_faults(self, g: Grant) -> None:
-        """File the grant's drops and delays of our in-links, as ``StepLinks`` per step."""
+        """File the grant's drops and delays of our in-links, as ``StepLinks`` per step. A repeated
+        step keeps what the first grant said (as sigma), but for links the clock drops later
+        because their follower was lost (``--on-agent-loss continue``): a step not yet taken adds
+        them; one taken with such a link is counted "revoked" (the record differs there)."""
+        if self.agent_id in g.gone and not self.rejoining:
+            e = RunError(f"{self.name}: the clock declared this follower lost (--on-agent-loss continue) and went "
+                         "on without it; start it again with --rejoin to rejoin the run", agent=self.name,
+                         step=self.last_step)
+            self._fail(e)
+            raise e
         if not g.drops and not g.delays:
             return
         faults = own_faults(g, self.own, self.sigma_floor)
@@ -204,29 +306,49 @@ class FollowerAgent(AgentBase):
             self._fail(e)
             raise e  # the grant is not used: no step may run without its delays
         for k, (cut, late) in faults.items():
-            if k not in self.links_at:  # a repeated step keeps what the first grant said, as sigma
-                p = g.sigma[k - g.first]
-                self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, late)
+            old = self.links_at.get(k)
+            if old is not None and old.cut.issuperset(cut):
+                continue  # the usual repeat
+            if k < self.k:  # taken: a link dropped after we used it
+                for _ in set(cut) - (old.cut if old is not None else set()) - self.lost_at.get(k, frozenset()):
+                    self.drops.add("revoked")
+                continue
+            p = g.sigma[k - g.first]
+            if old is not None:
+                cut = sorted(old.cut.union(cut))
+            self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, late)
 
     def _forget_sigma(self, before: int) -> None:
-        if self.links_at:
+        if self.links_at or self.lost_at:
             for s in range(self.sigma_floor, before):
                 self.links_at.pop(s, None)
+                self.lost_at.pop(s, None)
         super()._forget_sigma(before)
 
     def _on_grant_locked(self) -> None:
         self.flush_every = max(1, self.window // 4)
-        self._pump()
+        if self.dying is not None:
+            if self.grant_first > self.dying:  # the clock holds our row of the crash step
+                os.kill(os.getpid(), signal.SIGKILL)
+            return
+        if not self.rejoining:
+            self._pump()
 
     def _pump(self) -> None:
         """Publish and advance as far as grants and received states allow; flush the record rows
         when enough have gathered or when waiting for a grant. Caller holds the lock."""
+        if self.dying is not None:
+            return
         while True:
             k = self.k
             if not self.published:
                 if k > self.upto:
                     break
                 self._emit(k)
+                if k in self.crash_at or k in self.freeze_at:
+                    self._carry_out(k)
+                    if self.dying is not None:
+                        return
             if k >= self.T:
                 break
             p = self.sigma[k]
@@ -252,12 +374,64 @@ class FollowerAgent(AgentBase):
                 self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb], sl)
                 continue
             break  # a neighbour's w(k) is still missing
-        if self.nrec and (self.nrec >= self.flush_every or self.k > self.upto or self.k >= self.T):
+        if self.link_timeout is not None and self.k < self.T and self.published and (
+                self.blocked is None or self.blocked[0] != self.k):
+            self.blocked = (self.k, self.time.monotonic())
+        if self.nrec and (self.nrec >= self.flush_every or self.k > self.upto or self.k >= self.T or self.lost):
             self._flush()
+
+    def _carry_out(self, k: int) -> None:
+        """The plan's crash or freeze at step k, row k filed: flush it, then freeze, or wait to die."""
+        if self.nrec:
+            self._flush()
+        if k in self.freeze_at:
+            seconds = self.freeze_at.pop(k)
+            # a child continues us: a stopped process cannot; it stays in our process group, so
+            # the launcher's clean-up reaches it
+            subprocess.Popen(["/bin/sh", "-c", f"sleep {seconds!r}; kill -CONT {os.getpid()}"],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            os.kill(os.getpid(), signal.SIGSTOP)
+        if k in self.crash_at:
+            self.dying = k
+            if self.grant_first > k:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    def _give_up(self, now: float) -> None:
+        """``--link-timeout``: go on without the states step k still waits for. Lock held."""
+        k, since = self.blocked
+        if k != self.k or not self.published or now - since < self.link_timeout or self.dying is not None:
+            return
+        missing = self._missing(k)
+        if not missing:
+            return
+        p = self.sigma[k]
+        sl = self.links_at.get(k)
+        cut = sorted(set(missing) | (set() if sl is None else sl.cut))
+        self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, {})
+        self.lost_at[k] = frozenset(missing)
+        self.lost += [(k, j) for j in missing]
+        self.blocked = None
+        self._pump()
+
+    def _missing(self, k: int) -> list[int]:
+        """The in-neighbours whose state step k still waits for (0: the leader's x0). Lock held."""
+        p = self.sigma.get(k)
+        if p is None:
+            return []
+        sl = self.links_at.get(k)
+        if sl is not None and sl.reads is not None:  # delayed links read states of earlier steps
+            return [j for j, s in sl.reads if (self.lead.get(s) is None if j == keys.LEADER_ID
+                                               else (j, self.sigma.get(s)) not in self.inbox.get(s, _EMPTY))]
+        nb = self.nbrs[p] if sl is None else sl.nb
+        box, lead = self.inbox.get(k, _EMPTY), self.lead.get(k)
+        return [j for j in nb if (lead is None if j == keys.LEADER_ID else (j, p) not in box)]
 
     def _send_w(self, k: int) -> None:
         """w(k) to the listeners of graph sigma(k): the only thing on the critical path."""
         if k < self.T and self.sent < k:
+            if k in self.crash_at:  # our links are dropped from our crash on: nobody waits for it
+                self.sent = k
+                return
             pub = self.obs_pub.get(self.sigma[k])
             if pub is not None:
                 pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, self.w[0]))
@@ -323,6 +497,7 @@ class FollowerAgent(AgentBase):
         the plant update (``on_w``). ``sl``: the step's links when a grant changed them."""
         self._sort_out(k, p, sl)
         self.inbox.pop(k - self.keep, None)
+        self.heard.pop(k - HEARD_STEPS, None)
         self.lead.pop(k - self.keep, None)
         self._forget_sigma(k + 1 - MAX_WINDOW)
         if nb:
@@ -336,17 +511,26 @@ class FollowerAgent(AgentBase):
         self.k = k + 1
         self.published = False
 
-    def _flush(self) -> None:
+    def _flush(self, wait: tuple[int, tuple[int, ...]] | None = None) -> None:
+        lost, self.lost = tuple(self.lost[:MAX_LOST]), self.lost[MAX_LOST:]
         blk = RecordBlock(run_id=self.run_id, sender=self.agent_id, first=self.rec_first,
-                          rows=self.rows[: self.nrec])
+                          rows=self.rows[: self.nrec], lost=lost, wait=wait)
         self.record_pub.put(codec.encode(blk))
         self.rec_first += self.nrec
         self.nrec = 0
 
     def idle(self) -> None:
-        """Called by the main loop between waits: send rows held while stuck (for the clock's
-        diagnosis of which agent a stalled step waits for)."""
+        """Called by the main loop between waits: when stuck at a step since the last call, send
+        the rows held and whom the step waits for (the clock's diagnosis of a stalled step names
+        the links that do not deliver)."""
         with self.lock:
-            if self.nrec and self.flushed_at == self.k:
+            if self.blocked is not None:
+                self._give_up(self.time.monotonic())
+            stuck = self.flushed_at == self.k
+            if stuck and self.published and self.k < self.T and self.dying is None and not self.rejoining \
+                    and self.told_wait != self.k:
+                self.told_wait = self.k
+                self._flush(wait=(self.k, tuple(self._missing(self.k))))
+            elif self.nrec and stuck:
                 self._flush()
             self.flushed_at = self.k

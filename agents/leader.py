@@ -12,6 +12,7 @@ import numpy as np
 
 from poscon.agents.base import AgentBase
 from poscon.agents.links import link_counts
+from poscon.shared.model.digest import experiment_digest
 from poscon.shared.model.graphs import possible_neighbours
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import initial_states
@@ -20,7 +21,7 @@ from poscon.shared.sim import laws
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import MAX_WINDOW, LeaderBlock
+from poscon.shared.wire.messages import MAX_WINDOW, VERSION, LeaderBlock
 
 
 class LeaderAgent(AgentBase):
@@ -41,6 +42,7 @@ class LeaderAgent(AgentBase):
         """x0(next), shape (1, n0)."""
         self.next = 0
         self.peers = frozenset(i for i in sc.ids if keys.LEADER_ID in possible_neighbours(sc, i))
+        self.digest = experiment_digest(sc, steps=T, seed=seed, run_id=run_id, protocol=VERSION)
 
     def _declare(self) -> None:
         self.pub = self.bus.publisher(keys.leader(self.run_id))

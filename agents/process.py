@@ -1,6 +1,8 @@
 """The agent programs of a distributed run: ``poscon follower`` and ``poscon leader``.
 
-    poscon follower SCENARIO --id I [--design FILE] [--steps T] [--seed S] [--delays] [network flags]
+    poscon follower SCENARIO --id I [--design FILE] [--steps T] [--seed S] [--delays]
+                    [--link-timeout S] [--crash-at K ...] [--freeze-at K:SECONDS ...] [--rejoin]
+                    [network flags]
     poscon leader SCENARIO [--steps T] [--seed S] [network flags]
 
 Each parses its flags, builds its state machine (``follower.FollowerAgent``,
@@ -42,6 +44,16 @@ def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
                        help="the clock's fault plan delays links: hear every graph's key of each possible "
                             "neighbour and keep their last states, up to the plans' maximum delay (implied by a scenario whose "
                             "[[fault]] tables delay links)")
+        p.add_argument("--link-timeout", type=float, default=None, metavar="SECONDS",
+                       help="give up on a neighbour state still missing this long after the step could use it: "
+                            "the step goes on without that link, recorded as dropped (default: wait)")
+        p.add_argument("--crash-at", type=int, action="append", default=[], metavar="K",
+                       help="at step K file the state and kill this process (SIGKILL): a planned crash "
+                            "(the launcher passes it from the fault plan)")
+        p.add_argument("--freeze-at", action="append", default=[], metavar="K:SECONDS",
+                       help="at step K stop this process (SIGSTOP) for SECONDS: a planned freeze")
+        p.add_argument("--rejoin", action="store_true",
+                       help="restarted after a crash: resume where the clock says, from the state it holds")
     p.add_argument("--steps", type=int, default=None, help="T (default: the scenario's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the initial states (default: the scenario's)")
     add_runtime_args(p)
@@ -67,16 +79,47 @@ def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGa
     return d.for_follower(fid), d.mu
 
 
-def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions) -> int:
-    """Open the bus, run the agent to its end, close everything (also on SIGINT/SIGTERM)."""
+def freeze_points(values: Sequence[str]) -> tuple[tuple[int, float], ...]:
+    """``--freeze-at K:SECONDS`` values, checked (``ScenarioError`` naming the flag)."""
+    out = []
+    for v in values:
+        k, _, sec = v.partition(":")
+        try:
+            step, seconds = int(k), float(sec)
+        except ValueError:
+            raise ScenarioError("--freeze-at", f"expected K:SECONDS, found {v!r}") from None
+        if step < 0 or not 0 < seconds <= 3600:
+            raise ScenarioError("--freeze-at", f"needs a step >= 0 and 0 < seconds <= 3600, found {v!r}")
+        out.append((step, seconds))
+    return tuple(out)
+
+
+def check_link_timeout(link_timeout: float | None, deadline: float, delays: bool) -> None:
+    """``--link-timeout`` must be positive, below the deadline (else the clock aborts the step
+    first), and is not combined with delayed links (a late delayed state is not modelled)."""
+    if link_timeout is None:
+        return
+    if not (0 < link_timeout < deadline):
+        raise ScenarioError("--link-timeout", f"must be in (0, --deadline = {deadline:g}) seconds, found {link_timeout!r}")
+    if delays:
+        raise ScenarioError("--link-timeout", "is not supported with a fault plan that delays links")
+
+
+def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions, identity: str,
+              sc: Scenario) -> int:
+    """Open the bus, run the agent to its end, close everything (also on SIGINT/SIGTERM).
+    ``identity``: the process name (``transport.acl``) whose certificate a ``--secure`` run uses,
+    under the run's access-control list."""
     # here, not at the top: the launcher and the clock import ``planned_steps`` without zenoh
+    from poscon.shared.transport.acl import run_acl
     from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
     from poscon.shared.transport.zenoh_bus import open_bus
 
+    acl = None if opts.secure is None else run_acl(sc, opts.run_id, router="clock" if opts.mode == "client" else None)
     stop = threading.Event()
     prepare_runtime_process(opts)  # before zenoh starts its threads: they inherit the policy
     with SignalStop(stop) as sig:
-        with open_bus(opts) as bus:
+        with open_bus(opts, identity=identity, acl=acl) as bus:
             agent = agent_factory(bus)
             sig.also_wake(agent.wake)
             agent.start()
@@ -88,6 +131,7 @@ def follower_main(argv: Sequence[str] | None = None) -> int:
     args = agent_parser("poscon follower", True).parse_args(argv)
     from poscon.agents.follower import FollowerAgent
     from poscon.shared.model.load import load_scenario
+    from poscon.shared.transport.acl import follower_name
 
     opts = runtime_options(args)
     sc = load_scenario(args.scenario)
@@ -96,16 +140,21 @@ def follower_main(argv: Sequence[str] | None = None) -> int:
     T = planned_steps(sc, args.steps)
     gains, mu = _gains(sc, args.design, args.id)
     delays = args.delays or (sc.faults is not None and sc.faults.has_delays)
+    check_link_timeout(args.link_timeout, opts.deadline, delays)
+    freezes = freeze_points(args.freeze_at)
     return run_agent(lambda bus: FollowerAgent(sc, gains, mu, args.id, bus, opts.run_id, T, args.seed,
-                                                opts.deadline, delays=delays), opts)
+                                                opts.deadline, delays=delays, link_timeout=args.link_timeout,
+                                                crash_at=tuple(args.crash_at), freeze_at=freezes,
+                                                rejoin=args.rejoin), opts, follower_name(args.id), sc)
 
 
 def leader_main(argv: Sequence[str] | None = None) -> int:
     args = agent_parser("poscon leader", False).parse_args(argv)
     from poscon.agents.leader import LeaderAgent
     from poscon.shared.model.load import load_scenario
+    from poscon.shared.transport.acl import LEADER
 
     opts = runtime_options(args)
     sc = load_scenario(args.scenario)
     T = planned_steps(sc, args.steps)
-    return run_agent(lambda bus: LeaderAgent(sc, bus, opts.run_id, T, args.seed, opts.deadline), opts)
+    return run_agent(lambda bus: LeaderAgent(sc, bus, opts.run_id, T, args.seed, opts.deadline), opts, LEADER, sc)

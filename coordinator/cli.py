@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "leader": ("poscon.agents.process", "leader_main", "the leader process of a distributed run"),
     "follower": ("poscon.agents.process", "follower_main", "one follower process of a distributed run"),
     "replay": ("poscon.coordinator.viz.replay", "main", "stream a recorded run into Rerun"),
+    "launch": ("poscon.coordinator.commands.launch", "main", "a distributed run placed over several hosts (PLACEMENT.toml)"),
+    "certs": ("poscon.coordinator.commands.certs", "main", "certificates of a --secure run (CA and one per process)"),
 }
 """name -> (module, its ``main(argv) -> int`` function, one-line description)."""
 

@@ -8,7 +8,9 @@ The clock, the leader and the followers are the objects the processes run, wired
   message queued behind every put), so the ``VirtualTime`` knows when nothing is in flight and
   may jump to the next deadline;
 - can cut its agent off (``cut_off``, or ``cut_when`` on what it sends): from then on it neither
-  sends nor receives, as a frozen or unreachable process whose liveliness token is still there.
+  sends nor receives, as a frozen or unreachable process whose liveliness token is still there;
+- can lose single messages (``lose_when`` on what it sends, ``lose_in_when`` on what it is
+  delivered: a link cut at its receiver): those never arrive, the rest does.
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ class _TapPub:
 
     def put(self, payload: bytes) -> None:
         tap = self._tap
-        if tap.cut:
+        if tap.cut or (tap.lose_when is not None and tap.lose_when(self._key, payload)):
             return
         tap.network.around(lambda: self._inner.put(payload))
         if tap.cut_when is not None and tap.cut_when(self._key, payload):
@@ -92,6 +94,8 @@ class TapBus:
         self.network, self.cut_when = network, cut_when
         self.inner = MemoryBus(network.net)
         self.cut = False
+        self.lose_when: Callable[[str, bytes], bool] | None = None
+        self.lose_in_when: Callable[[str, bytes], bool] | None = None
 
     @property
     def on_error(self):
@@ -109,7 +113,11 @@ class TapBus:
         return _TapPub(self, key, self.inner.publisher(key))
 
     def subscribe(self, key: str, fn: Payload) -> None:
-        self.inner.subscribe(key, lambda p: None if self.cut else fn(p))
+        def deliver(p: bytes) -> None:
+            if not self.cut and (self.lose_in_when is None or not self.lose_in_when(key, p)):
+                fn(p)
+
+        self.inner.subscribe(key, deliver)
 
     def subscribe_keyed(self, key: str, fn: Keyed) -> None:
         self.inner.subscribe_keyed(key, lambda k, p: None if self.cut else fn(k, p))
@@ -130,7 +138,8 @@ class MemoryRun:
     def __init__(self, sc, design, T: int, seed: int | None = None, *, window: int = 16, rate: float | None = None,
                  skip: tuple[int, ...] = (), deadline: float = 2.0, startup_timeout: float = STARTUP_TIMEOUT,
                  cut_when: dict[int, Callable[[str, bytes], bool]] | None = None, sink=None,
-                 faults: FaultRealization | None = None, delays: bool | None = None) -> None:
+                 faults: FaultRealization | None = None, delays: bool | None = None,
+                 on_agent_loss: str = "stop", link_timeout: float | None = None) -> None:
         """``faults``: the run's fault realization (the clock sends it with its grants); the
         followers keep earlier states (``delays``, default: whether it delays links)."""
         self.network = SettlingNetwork()
@@ -139,15 +148,16 @@ class MemoryRun:
         self.recorder = Recorder(sc, T, sink, faults=faults)
         self.clock_bus = self.network.bus()
         self.clock = Clock(sc, self.clock_bus, RID, T, seed, deadline=deadline, recorder=self.recorder,
-                           options=ClockOptions(window=window, rate=rate, startup_timeout=startup_timeout),
-                           time=self.time, faults=faults)
+                           options=ClockOptions(window=window, rate=rate, startup_timeout=startup_timeout,
+                                                on_agent_loss=on_agent_loss),
+                           time=self.time, faults=faults, design=design)
         if delays is None:
             delays = faults is not None and faults.has_delays
         cut_when = cut_when or {}
         self.buses = {a: self.network.bus(cut_when.get(a)) for a in (0, *sc.ids) if a not in skip}
         self.agents = [LeaderAgent(sc, self.buses[0], RID, T, seed, deadline, time=self.time)] if 0 in self.buses else []
         self.agents += [FollowerAgent(sc, design.for_follower(f.id), design.mu, f.id, self.buses[f.id], RID, T, seed,
-                                      deadline, delays=delays, time=self.time)
+                                      deadline, delays=delays, link_timeout=link_timeout, time=self.time)
                         for f in sc.followers if f.id in self.buses]
         self.results: dict[int, int | BaseException] = {}
         """agent id -> the exit code its ``wait`` returned, or what it raised."""

@@ -46,6 +46,7 @@ def test_counts_agree_with_the_per_run_minima(study):
 
 def test_parallel_equals_serial(study):
     assert poscon.montecarlo("paper", 8, seed=3, steps=40, workers=2) == study
+    assert poscon.montecarlo("paper", 8, seed=3, steps=40, workers=2, executor="local") == study
 
 
 def test_out_writes_the_json_and_the_histogram(tmp_path):
@@ -75,6 +76,9 @@ def test_each_run_is_a_simulation_with_its_own_seed_under_a_fault_plan(tmp_path)
     ({"runs": 2, "seed": -3}, ["--runs", "2", "--seed", "-3"], "--seed"),
     ({"runs": 2, "steps": 0}, ["--runs", "2", "--steps", "0"], "--steps"),
     ({"runs": 2, "workers": 0}, ["--runs", "2", "--workers", "0"], "--workers"),
+    ({"runs": 2, "executor": "dask"}, ["--runs", "2", "--executor", "dask"], "--executor"),
+    ({"runs": 2, "executor": "dask://h:1", "workers": 2}, ["--runs", "2", "--executor", "dask://h:1", "--workers", "2"],
+     "--workers"),
 ])
 def test_bad_arguments_are_the_command_lines_errors(capsys, tmp_path, kwargs, argv, flag):
     with pytest.raises(poscon.ScenarioError) as e:

@@ -148,13 +148,15 @@ def test_malformed_link_masks_drop_the_grant(first, drops, delays):
 
 def test_link_masks_of_a_wrong_form_are_malformed():
     head = [VERSION, Tag.GRANT, RID, 14, 10, [0, 0], 8]
-    assert codec.decode_grant(msgpack.packb(head + [[b"\x05", b""], []], use_bin_type=True), RID, 2).drops == (5, 0)
+    ok = head + [[b"\x05", b""], [], []]
+    assert codec.decode_grant(msgpack.packb(ok, use_bin_type=True), RID, 2).drops == (5, 0)
     for tail in ([[b"\x05\x00", b""], []],         # a trailing zero byte: not minimal
                  [[5, b""], []],                     # an int, not binary
                  [b"\x05", []],                      # not a list
                  [[], [[b"\x01"], [b"", b""]]],      # a delay entry without its d bytes
                  [[], [[b"\x01", [1]], [b"", b""]]]):  # d as a list
-        assert reason(codec.decode_grant, msgpack.packb(head + tail, use_bin_type=True), RID, 2) == "malformed"
+        body = head + tail + [[]]
+        assert reason(codec.decode_grant, msgpack.packb(body, use_bin_type=True), RID, 2) == "malformed"
     for bad in (Grant(run_id=RID, upto=3, first=0, sigma=(0,), window=1, drops=(-1,)),
                 Grant(run_id=RID, upto=3, first=1, sigma=(0,), window=1, delays=((1, (300,)),))):
         with pytest.raises(ProtocolError):
@@ -233,3 +235,66 @@ def test_non_finite_in_long_blocks_is_rejected(bad):
     rows[39, -1] = bad
     buf = codec.encode(RecordBlock(run_id=RID, sender=1, first=0, rows=rows))
     assert reason(codec.decode_record_block, buf, SH, RID, 1) == "non_finite"
+
+
+# -- protocol 3: losses, digests, rejoins, lost followers ------------------------------------------
+
+
+def test_a_record_block_carries_its_lost_links_exactly():
+    width = SH.row_width(1)
+    rows = np.ones((3, width))
+    blk = RecordBlock(run_id=RID, sender=1, first=7, rows=rows, lost=((7, 2), (8, 0), (9, 5)))
+    m = codec.decode_record_block(codec.encode(blk), SH, RID, 1)
+    assert m.lost == ((7, 2), (8, 0), (9, 5)) and np.array_equal(m.rows, rows)
+
+
+@pytest.mark.parametrize("lost, why", [
+    ([7, 2, 8], "odd"),                 # not pairs
+    ([10, 2], "beyond the last row"),   # a loss of a step after the block's last row
+    ([7, -1], "negative sender"),
+    ([7.0, 2], "float step"),
+    ([7, 2] * 513, "too many"),         # more than MAX_LOST pairs
+])
+def test_malformed_lost_links_drop_the_block(lost, why):
+    body = [VERSION, Tag.RECORD_BLOCK, RID, 1, 7, np.ones((3, SH.row_width(1))).tobytes(), lost]
+    assert reason(codec.decode_record_block, msgpack.packb(body, use_bin_type=True), SH, RID, 1) == "malformed", why
+
+
+def test_ready_carries_digest_and_rejoin_and_the_rejoin_message_round_trips():
+    from poscon.shared.wire.messages import Rejoin
+
+    r = Ready(run_id=RID, sender=5, pid=77, digest=(("design", "ab" * 8), ("steps", "cd" * 8)), rejoin=True)
+    assert codec.decode_ready(codec.encode(r), RID, sender=5) == r
+    row = np.arange(SH.row_width(2), dtype=float)
+    back = codec.decode_rejoin(codec.encode(Rejoin(run_id=RID, sender=2, step=40, row=row)), SH, RID, 2)
+    assert (back.sender, back.step) == (2, 40) and back.row.tobytes() == row.tobytes()
+    assert reason(codec.decode_rejoin, codec.encode(Rejoin(run_id=RID, sender=2, step=40, row=row)), SH, RID, 1) \
+        == "wrong_sender"
+    assert reason(codec.decode_rejoin, codec.encode(Rejoin(run_id=RID, sender=2, step=40, row=row[:-1])),
+                  SH, RID, 2) == "malformed"
+
+
+def test_a_grant_names_the_followers_declared_lost():
+    g = Grant(run_id=RID, upto=20, first=5, sigma=(0, 1), window=16, gone=(3, 7))
+    assert codec.decode_grant(codec.encode(g), RID, n_graphs=2) == g
+    body = [VERSION, Tag.GRANT, RID, 20, 5, [0, 1], 16, [], [], [0]]
+    assert reason(codec.decode_grant, msgpack.packb(body), RID) == "malformed"  # follower ids are >= 1
+
+
+def test_the_digest_names_what_differs():
+    from poscon.shared.model.digest import differences
+    from poscon.shared.model.load import load_scenario
+    from tests.test_protocol import hand_design
+
+    sc = load_scenario("paper-repaired")
+    d1, d2 = hand_design(sc, 0.2), hand_design(sc, 0.21)
+    base = dict(steps=100, seed=None, run_id="r", protocol=VERSION)
+    from poscon.shared.model.digest import experiment_digest as ed
+    a = ed(sc, **base, gains=d1.for_follower(2), mu=d1.mu)
+    assert differences(a, ed(sc, **base, gains=d1.for_follower(2), mu=d1.mu)) == []
+    assert differences(a, ed(sc, **base, gains=d2.for_follower(2), mu=d2.mu)) == ["design"]
+    assert differences(a, ed(sc, **{**base, "steps": 101}, gains=d1.for_follower(2), mu=d1.mu)) == ["steps"]
+    assert differences(a, ed(sc, **{**base, "seed": sc.seed}, gains=d1.for_follower(2), mu=d1.mu)) == []
+    other = sc.with_changes(graphs=sc.graphs[:1])
+    assert differences(a, ed(other, **base, gains=d1.for_follower(2), mu=d1.mu)) == ["scenario"]
+    assert differences(a, ed(sc, **base)) == ["design"]  # the leader's has no design item

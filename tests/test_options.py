@@ -13,7 +13,7 @@ import pytest
 
 from poscon.shared.cli.args import add_runtime_args, runtime_options
 from poscon.shared.errors import ScenarioError
-from poscon.shared.transport.options import DEFAULT_DEADLINE, RuntimeOptions
+from poscon.shared.transport.options import CA_CERT, DEFAULT_DEADLINE, RuntimeOptions, identity_files
 
 
 def parse(argv: list[str]) -> RuntimeOptions:
@@ -43,6 +43,37 @@ def test_argv_is_the_inverse_of_the_parser(opts, tmp_path):
     conf.write_text("{}", encoding="utf-8")
     with_file = RuntimeOptions(config=conf, zenoh_set=opts.zenoh_set)
     assert parse(with_file.argv()) == with_file
+
+
+@pytest.fixture
+def secure_dir(tmp_path):
+    """A --secure directory as far as the options look: a directory with a CA certificate
+    (the certificates themselves: tests/test_certs.py, tests/test_secure_transport.py)."""
+    d = tmp_path / "certs"
+    d.mkdir()
+    (d / CA_CERT).write_text("-----BEGIN CERTIFICATE-----\n", encoding="utf-8")
+    return d
+
+
+def test_secure_round_trips_and_needs_tls_endpoints(secure_dir):
+    opts = RuntimeOptions(secure=secure_dir, listen=("tls/127.0.0.1:0",), connect=("tls/10.0.0.5:7447",), run_id="r")
+    assert parse(opts.argv()) == opts and opts.argv()[-2:] == ["--secure", str(secure_dir)]
+    assert parse(["--secure", str(secure_dir)]).secure == secure_dir
+    assert parse([]).secure is None and "--secure" not in RuntimeOptions().argv()
+    for flag, ep in (("--listen", "tcp/127.0.0.1:0"), ("--connect", "unixsock-stream//tmp/x.sock"),
+                     ("--connect", "quic/127.0.0.1:7447")):
+        with pytest.raises(ScenarioError) as e:
+            parse(["--secure", str(secure_dir), flag, ep])
+        assert e.value.where == flag and "tls/HOST:PORT" in str(e.value) and ep in str(e.value)
+    assert parse(["--listen", "tcp/127.0.0.1:0"]).secure is None  # plain endpoints stay fine without it
+
+
+def test_secure_needs_a_directory_with_the_ca(tmp_path, secure_dir):
+    for d, why in ((tmp_path / "nope", "no such directory"), (tmp_path, f"holds no CA certificate {CA_CERT}")):
+        with pytest.raises(ScenarioError) as e:
+            parse(["--secure", str(d)])
+        assert e.value.where == f"--secure {d}" and why in str(e.value) and "poscon certs init" in str(e.value)
+    assert identity_files(secure_dir, "follower-3") == (secure_dir / "follower-3.crt", secure_dir / "follower-3.key")
 
 
 def test_zenoh_set_keeps_order_and_splits_at_the_first_equals_sign():
@@ -106,11 +137,13 @@ def loaded_after(code: str, *argv: str) -> set[str]:
     return set(json.loads(out.stdout))
 
 
-def test_the_flags_load_zenoh_only_to_check_a_zenoh_set():
+def test_the_flags_load_zenoh_only_to_check_a_zenoh_set(secure_dir):
     """--help and option parsing stay light: zenoh is imported only to check --zenoh-set pairs."""
     code = ("import argparse, sys\nfrom poscon.shared.cli.args import add_runtime_args, runtime_options\n"
             "p = argparse.ArgumentParser(); add_runtime_args(p); runtime_options(p.parse_args(sys.argv[1:]))")
     assert "zenoh" not in loaded_after(code, "--connect", "tcp/127.0.0.1:7447", "--run-id", "r", "--pin-threads", "off")
+    assert not {m for m in loaded_after(code, "--secure", str(secure_dir), "--listen", "tls/127.0.0.1:0")
+                if m.startswith(("zenoh", "cryptography"))}
     assert "zenoh" in loaded_after(code, "--zenoh-set", "transport/link/tx/lease=2000")
 
 

@@ -197,16 +197,20 @@ def test_a_realization_of_another_run_is_refused():
         PlannedFaults(real, sc, 120, switching_signal(sc, 120, 1))
 
 
-@pytest.mark.parametrize("kind, extra", [("crash", "agent = 3\nstep = 10\nrestart_after = 5"),
-                                         ("freeze", "agent = 2\nstep = 4\nseconds = 1.5")])
-def test_crash_and_freeze_are_refused_naming_file_fault_and_field(tmp_path, kind, extra):
+def test_a_crash_plan_drops_every_link_of_the_absent_follower_in_the_grants():
+    """The clock sends a crashed follower's links as dropped while it is absent (its own row of
+    the first absent step aside, it neither sends nor is waited for)."""
     sc = load_scenario("paper")
-    path = tmp_path / "plan.toml"
-    path.write_text(PLANS["bernoulli"] + f'[[fault]]\nkind = "{kind}"\n{extra}\n')
-    with pytest.raises(ScenarioError) as ei:
-        run_plan(sc, path)
-    assert ei.value.where == f"{path}: fault #2 ({kind}): kind"
-    assert "not supported by the distributed runtime" in ei.value.problem
+    plan = loads_faults('[[fault]]\nkind = "crash"\nagent = 3\nstep = 10\nrestart_after = 5\n', "p", sc)
+    T = 40
+    sigma = switching_signal(sc, T, 1)
+    real = run_realization(plan, sc, T, 1)
+    drops, _ = PlannedFaults(real, sc, T, sigma).masks(0, T - 1)
+    for k in range(T):
+        rows = real.links[sigma[k]]
+        touching = {b for b, (j, i) in enumerate(rows.tolist()) if 3 in (j, i)}
+        got = {b for b in range(len(rows)) if drops[k] >> b & 1}
+        assert got == (touching if 10 <= k < 15 else set()), k
 
 
 def test_a_given_plan_replaces_the_scenarios_own(tmp_path):

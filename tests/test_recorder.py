@@ -38,6 +38,26 @@ def record_rows(sc, traj) -> dict[int, np.ndarray]:
     return out
 
 
+def feed(rec: Recorder, ref, rows: dict, upto: int, done: dict, rng: np.random.Generator, stride: int = 0) -> None:
+    """Blocks of 1..256 steps from every agent (the leader 0 and ``rows``' followers), out of step
+    with each other, until steps 0..upto are in (``done``: steps each agent has sent so far);
+    ``completed`` whenever more than ``stride`` new steps are complete, and at ``upto``."""
+    T, told = len(ref.sigma), min(done.values()) - 1
+    while min(done.values()) <= upto:
+        for a in done:
+            if done[a] <= upto:
+                S = min(int(rng.integers(1, 257)), T + 1 - done[a])
+                if a == 0:
+                    rec.add_leader(done[a], ref.x0[done[a]:done[a] + S])
+                else:
+                    rec.add_rows(a, done[a], rows[a][done[a]:done[a] + S])
+                done[a] += S
+        complete = min(min(done.values()) - 1, upto)
+        if complete - told > stride or complete == upto:
+            rec.completed(complete)
+            told = complete
+
+
 @pytest.fixture(scope="module")
 def paper_run():
     sc = load_scenario("paper")
@@ -54,23 +74,8 @@ def test_rows_in_blocks_of_any_size_give_the_simulators_record_and_feed(paper_ru
     rows = record_rows(sc, ref)
     sink = CollectingSink()
     rec = Recorder(sc, T, sink)
-    rng = np.random.default_rng(5)
     rec.granted(0, ref.sigma)
-    done = {a: 0 for a in (0, *rows)}
-    upto = -1
-    while min(done.values()) <= T:
-        for a in done:
-            if done[a] <= T:
-                S = min(int(rng.integers(1, 257)), T + 1 - done[a])
-                if a == 0:
-                    rec.add_leader(done[a], ref.x0[done[a]:done[a] + S])
-                else:
-                    rec.add_rows(a, done[a], rows[a][done[a]:done[a] + S])
-                done[a] += S
-        complete = min(done.values()) - 1
-        if complete - upto > 37 or complete == T:
-            rec.completed(complete)
-            upto = complete
+    feed(rec, ref, rows, T, {a: 0 for a in (0, *rows)}, np.random.default_rng(5), stride=37)
     firsts = [b[0] for b in sink.blocks]
     sizes = [len(b[1]) for b in sink.blocks]
     assert firsts[0] == 0 and all(f + s == g for f, s, g in zip(firsts, sizes, firsts[1:]))

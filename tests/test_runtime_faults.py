@@ -9,7 +9,6 @@ cover the processes, both Zenoh modes, the three windows and a scenario's own ``
 
 from __future__ import annotations
 
-import subprocess
 import uuid
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from poscon.shared.record.trajectory import load_trajectory
 from poscon.shared.sim.simulator import simulate
 from poscon.shared.theory.generate import generate_scenario
 from tests.rerun_support import edge_rows, expected_arcs, read_recording
-from tests.test_runtime import CLI, launch, summary, wait_gone
+from tests.test_runtime import launch, summary, wait_gone
 
 pytestmark = pytest.mark.slow
 
@@ -120,8 +119,8 @@ BAD_PLANS = {
     "steps": ('[[fault]]\nkind = "gilbert"\nlinks = "all"\np_enter = 0.1\np_exit = 0.5\nfrom = 30\nto = 10\n',
               "fault #1 (gilbert): to: reversed step range"),
     "delay": ('[[fault]]\nkind = "delay"\nlinks = "all"\nd = 99\n', "fault #1 (delay): d: delay 99 is beyond"),
-    "crash": ('[[fault]]\nkind = "crash"\nagent = 2\nstep = 5\nrestart_after = 3\n',
-              "fault #1 (crash): kind: a crash is not supported by the distributed runtime"),
+    "leader": ('[[fault]]\nkind = "crash"\nagent = 0\nstep = 5\nrestart_after = 3\n',
+               "fault #1 (crash): agent: a crash of the leader (0) is not supported"),
 }
 
 
@@ -139,12 +138,23 @@ def test_a_bad_plan_ends_poscon_run_with_exit_2_before_anything_starts(tmp_path,
     assert wait_gone(run_id, 1.0) == []
 
 
-def test_the_clock_program_refuses_a_freeze_with_exit_2(tmp_path):
-    plan_path = tmp_path / "freeze.toml"
-    plan_path.write_text('[[fault]]\nkind = "freeze"\nagent = 4\nstep = 10\nseconds = 1.0\n')
-    cp = subprocess.run(CLI + ["clock", "paper", "--faults", str(plan_path), "--out", str(tmp_path / "run"),
-                               "--rerun", "off", "--run-id", "F" + uuid.uuid4().hex[:10]],
-                        capture_output=True, text=True, timeout=60)
+@pytest.mark.parametrize("flags, where", [
+    (["--link-timeout", "0"], "--link-timeout: must be in (0, --deadline = 2)"),
+    (["--link-timeout", "3"], "--link-timeout: must be in (0, --deadline = 2)"),
+    (["--on-agent-loss", "maybe"], "--on-agent-loss"),
+])
+def test_bad_loss_flags_end_poscon_run_with_exit_2(tmp_path, flags, where):
+    run_id = "F" + uuid.uuid4().hex[:10]
+    cp, out, _ = launch(tmp_path, "paper", *flags, run_id=run_id)
     assert cp.returncode == 2, cp.stderr
-    assert f"{plan_path}: fault #1 (freeze): kind: a freeze is not supported" in cp.stderr
-    assert "listening" not in cp.stdout and not (tmp_path / "run").exists()
+    assert where in cp.stderr and "Traceback" not in cp.stderr, cp.stderr
+    assert not out.exists()
+
+
+def test_a_link_timeout_with_delayed_links_is_refused_naming_the_flag(tmp_path):
+    plan_path = tmp_path / "delay.toml"
+    plan_path.write_text('[[fault]]\nkind = "delay"\nlinks = "all"\nd = 2\n')
+    cp, out, _ = launch(tmp_path, "paper", "--faults", str(plan_path), "--link-timeout", "0.5",
+                        run_id="F" + uuid.uuid4().hex[:10])
+    assert cp.returncode == 2 and "--link-timeout: is not supported with a fault plan that delays links" in cp.stderr
+    assert not out.exists()

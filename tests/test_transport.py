@@ -24,8 +24,8 @@ import zenoh
 from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.transport.memory import MemoryBus, MemoryNetwork, key_matches
 from poscon.shared.transport.options import RuntimeOptions
-from poscon.shared.transport.zenoh_bus import (CONNECT_TIMEOUT_MS, LINK_BATCH, LOOPBACK_ANY_PORT, MAX_MESSAGE_SIZE,
-                                               ZenohBus, open_bus, zenoh_config)
+from poscon.shared.transport.zenoh_bus import (CONNECT_TIMEOUT_MS, LEASE_MS, LINK_BATCH, LOOPBACK_ANY_PORT,
+                                               MAX_MESSAGE_SIZE, ZenohBus, open_bus, zenoh_config)
 from poscon.shared.wire import keys
 
 WAIT = 20.0
@@ -153,6 +153,20 @@ def test_config_without_a_file_is_poscons_peer():
     assert get(conf, "transport/link/rx/max_message_size") == MAX_MESSAGE_SIZE
     assert get(conf, "listen/endpoints") == [LOOPBACK_ANY_PORT]  # peers do not relay: reachable directly
     assert get(conf, "connect/endpoints") == []
+    assert get(conf, "transport/link/tx/lease") == LEASE_MS == 2000 and get(conf, "transport/link/tx/keep_alive") == 4
+    assert get(conf, "access_control")["enabled"] is False  # nothing of --secure without it
+    assert get(conf, "transport/link/tls")["enable_mtls"] is None
+
+
+def test_the_lease_is_poscons_unless_the_file_or_a_zenoh_set_says_otherwise(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text("{ transport: { link: { tx: { lease: 5000, keep_alive: 5 } } } }", encoding="utf-8")
+    conf = zenoh_config(RuntimeOptions(config=f))
+    assert (get(conf, "transport/link/tx/lease"), get(conf, "transport/link/tx/keep_alive")) == (5000, 5)
+    f.write_text("{ mode: 'peer' }", encoding="utf-8")
+    assert get(zenoh_config(RuntimeOptions(config=f)), "transport/link/tx/lease") == LEASE_MS
+    conf = zenoh_config(RuntimeOptions(zenoh_set=(("transport/link/tx/lease", "1000"),)))
+    assert (get(conf, "transport/link/tx/lease"), get(conf, "transport/link/tx/keep_alive")) == (1000, 4)
 
 
 @pytest.mark.parametrize("mode", ["client", "router"])

@@ -1,4 +1,5 @@
-"""``poscon.montecarlo``: R seeded runs over the initial-condition range, on every core.
+"""``poscon.montecarlo``: R seeded runs over the initial-condition range, on every core (or on a
+Dask cluster: ``_executor``).
 
 Run r draws its initial states with seed S + r (``model.seeded.initial_states``); the switching
 signal is the scenario's own for every run (resolved once), so runs differ only in x0(0) and
@@ -11,11 +12,10 @@ parameter (``_sweep``), the same seeds at every value, all values' runs in one p
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-from poscon import _faults, _inputs, _sweep
+from poscon import _executor, _faults, _inputs, _sweep
 from poscon.shared.errors import ScenarioError
 
 if TYPE_CHECKING:
@@ -25,8 +25,6 @@ if TYPE_CHECKING:
     from poscon.shared.model.scenario import Scenario
 
 QUANTILES = (0.5, 0.9, 0.99, 1.0)
-CHUNK_MAX = 64
-"""Seeds per worker task at most: small enough to spread over the cores and report progress."""
 
 
 def _chunk(args: tuple[str, dict, list[int], int, bool]) -> list[dict[str, Any]]:
@@ -77,32 +75,14 @@ def _fixed(sc: "Scenario", T: int) -> "Scenario":
     return sc.with_changes(switching=Switching(kind="sequence", dwell=1, order=tuple(sc.graphs[p].name for p in sig)))
 
 
-def _pool(total: int, workers: int | None) -> tuple[int, int]:
-    """(workers, seeds per task) for ``total`` runs: every core by default, a few tasks per worker."""
-    workers = workers or min(os.cpu_count() or 1, max(1, total // 4))
-    return workers, max(1, min(CHUNK_MAX, total // (4 * workers) or 1))
-
-
-def _execute(jobs: list[tuple], workers: int, total: int,
+def _execute(executor: "_executor.ExecutorSpec", total: int, jobs_for: Callable[[int], list[tuple]],
              progress: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
-    """Every job's records, in job order (so the result does not depend on ``workers``)."""
-    from concurrent.futures import ProcessPoolExecutor
-    from contextlib import ExitStack
-    from multiprocessing import get_context
+    """Every job's records, in job order (so the result depends on neither executor nor workers)."""
+    return [rec for part in _executor.run(executor, _chunk, total, jobs_for, progress) for rec in part]
 
-    results: list[dict[str, Any]] = []
-    with ExitStack() as stack:
-        if workers == 1:
-            parts: Any = map(_chunk, jobs)
-        else:
-            # spawn, not fork: nothing of the parent's state (or a future session) is inherited
-            ex = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")))
-            parts = ex.map(_chunk, jobs)
-        for part in parts:
-            results += part
-            if progress:
-                progress(len(results), total)
-    return results
+
+def _spec(executor: "_executor.ExecutorSpec | str | None", workers: int | None) -> "_executor.ExecutorSpec":
+    return executor if isinstance(executor, _executor.ExecutorSpec) else _executor.parse(executor, workers)
 
 
 def _runs(sc: "Scenario", design: "Design", seeds: list[int], T: int, size: int, bounds: bool) -> list[tuple]:
@@ -145,27 +125,31 @@ def _aggregate(sc: "Scenario", results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def study(sc: "Scenario", design: "Design", runs: int, seed: int, steps: int | None = None,
-          workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+          workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+          executor: "_executor.ExecutorSpec | str | None" = None) -> dict[str, Any]:
     """Run the study and aggregate it: the ``montecarlo.json`` content. Under the scenario's fault
     plan, run r draws its faults from seed S + r too."""
     T = sc.steps if steps is None else steps
-    workers, size = _pool(runs, workers)
-    jobs = _runs(_fixed(sc, T), design, [seed + r for r in range(runs)], T, size, bounds=False)
-    results = _execute(jobs, workers, runs, progress)
+    fixed, seeds = _fixed(sc, T), [seed + r for r in range(runs)]
+    results = _execute(_spec(executor, workers), runs,
+                       lambda size: _runs(fixed, design, seeds, T, size, bounds=False), progress)
     return {**_header(sc, design, runs, seed, T), **_aggregate(sc, results)}
 
 
 def sweep_study(sc: "Scenario", design: "Design", sw: "_sweep.Sweep", runs: int, seed: int, steps: int | None = None,
-                workers: int | None = None, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+                workers: int | None = None, progress: Callable[[int, int], None] | None = None,
+                executor: "_executor.ExecutorSpec | str | None" = None) -> dict[str, Any]:
     """The study at every value of the sweep (``_sweep``), the same seeds S..S+R-1 at each, all
     values' runs in one pool: the ``montecarlo.json`` content with a ``"sweep"`` object."""
     T = sc.steps if steps is None else steps
     total = runs * len(sw.values)
-    workers, size = _pool(total, workers)
     fixed, seeds = _fixed(sc, T), [seed + r for r in range(runs)]
-    jobs = [job for v in sw.values
-            for job in _runs(fixed.with_changes(faults=sw.plan_at(v)), design, seeds, T, size, bounds=True)]
-    results = _execute(jobs, workers, total, progress)
+
+    def jobs_for(size: int) -> list[tuple]:
+        return [job for v in sw.values
+                for job in _runs(fixed.with_changes(faults=sw.plan_at(v)), design, seeds, T, size, bounds=True)]
+
+    results = _execute(_spec(executor, workers), total, jobs_for, progress)
     parts = [results[n * runs:(n + 1) * runs] for n in range(len(sw.values))]
     points = [_sweep.point(v, part, _aggregate(sc, part)) for v, part in zip(sw.values, parts)]
     positivity = all(r["positivity"] for r in results)
@@ -293,18 +277,24 @@ _NO_SWEEP_BODY = ("any_negative_fraction", "followers", "min_state_per_run")
 
 def montecarlo(scenario: "Scenario | str | Path", runs: int, *, seed: int = 0, steps: int | None = None,
                design: "Design | str | Path | None" = None, controller: str | None = None, faults: Any = None,
-               sweep: Any = None, workers: int | None = None, out: "str | Path | None" = None,
-               progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
+               sweep: Any = None, workers: int | None = None, executor: str | None = None,
+               out: "str | Path | None" = None, progress: Callable[[int, int], None] | None = None) -> MonteCarloResult:
     """``runs`` seeded simulations, run r with initial states (and the draws of a fault plan)
     from seed ``seed + r`` (the switching signal is the scenario's for every run), on ``workers``
     processes (default: every core). design, controller, faults: as ``simulate``. sweep: one
     parameter of the fault plan over values, ``"p=0:0.6:0.1"``, ``"p=0,0.2,0.5"`` or
-    ``("p", values)`` (``_sweep``): the runs at every value. out: also write montecarlo.json and
-    montecarlo.png (montecarlo-sweep.png with a sweep) into that directory."""
+    ``("p", values)`` (``_sweep``): the runs at every value. executor: where the runs go (``_executor``):
+    ``"local"`` (the default: ``workers`` processes here), ``"dask://HOST:PORT"`` (the workers of
+    that Dask scheduler; ``workers`` must then be None) or ``"dask://local"`` (a Dask cluster of
+    ``workers`` processes started here for the study); Dask needs ``pip install 'poscon[cluster]'``
+    and, on every worker, the same poscon and numpy; the result is the local one exactly. out:
+    also write montecarlo.json and montecarlo.png (montecarlo-sweep.png with a sweep) into that
+    directory."""
     _inputs.at_least("runs", runs, 1)
     _inputs.at_least("seed", seed, 0)
     _inputs.at_least("steps", steps, 1)
     _inputs.at_least("workers", workers, 1)
+    ex = _executor.parse(executor, workers)
     sw_spec = None if sweep is None else _sweep.spec(sweep)
     sc = _inputs.with_controller(_inputs.scenario(scenario), controller)
     if faults is not None:
@@ -312,9 +302,9 @@ def montecarlo(scenario: "Scenario | str | Path", runs: int, *, seed: int = 0, s
     sw = None if sw_spec is None else _sweep.resolve(sw_spec, sc.faults)
     d = _inputs.run_design(design, sc)
     if sw is None:
-        data = study(sc, d, runs, seed, steps, workers, progress=progress)
+        data = study(sc, d, runs, seed, steps, progress=progress, executor=ex)
     else:
-        data = sweep_study(sc, d, sw, runs, seed, steps, workers, progress=progress)
+        data = sweep_study(sc, d, sw, runs, seed, steps, progress=progress, executor=ex)
     if out is None:
         return MonteCarloResult(data)
     from poscon.shared import atomic

@@ -24,6 +24,15 @@ clock feeds. What it guarantees:
   opens, as sigma; the followers apply them (``agents.links``), so the run is the simulator's
   under the same plan. A grant's link masks take at most ``MAX_GRANT_FAULT_BYTES`` (fewer steps
   if need be).
+- **Crashes.** Under a plan with crashes, follower i absent for [a, b) files its row of step a
+  (its held state) and is killed; the clock waits for nobody else's leave: i is excused at the
+  steps a < k < b, whose record rows are the held one (u = NaN, as the simulator records it), and
+  no step >= b is granted before i, restarted with ``--rejoin``, has sent its rejoin Ready and
+  been told (``Rejoin``) to resume at b from that held state.
+- **Link losses.** A follower under ``--link-timeout`` reports in its record blocks the links it
+  gave up on; they go into the record's effective graphs (``Recorder.add_faults``).
+- **Integrity.** Every Ready carries the digest of the agent's experiment (``model.digest``); one
+  that differs from the clock's own aborts the roll call, naming the agent and the items.
 - **Heartbeat.** With nothing new to grant, the clock repeats its grant every
   ``messages.heartbeat_period(deadline)``, so waiting agents know it is alive.
 
@@ -44,14 +53,16 @@ import numpy as np
 from poscon.coordinator.runtime.faults import PlannedFaults
 from poscon.coordinator.runtime.recorder import Outcome, Recorder
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
+from poscon.shared.model.digest import differences, experiment_digest
 from poscon.shared.model.fault_realization import FaultRealization
+from poscon.shared.model.gains import Design
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.model.seeded import switching_signal
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import (DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT, Drops, End, Grant,
-                                         heartbeat_period)
+from poscon.shared.wire.messages import (DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT, VERSION, Drops, End, Grant,
+                                         Ready, Rejoin, heartbeat_period)
 
 LOOP_PERIOD = 0.25
 """Longest wait of the main loop once the run has started: how late a deadline may be noticed."""
@@ -61,6 +72,10 @@ PROGRESS_PERIOD = 0.2
 """Seconds between two progress reports (``on_progress``)."""
 REPORT_WAIT = 2.0
 """After End, seconds (at most the deadline) to wait for the agents' reports."""
+
+
+AGENT_LOSS = ("stop", "continue")
+"""``--on-agent-loss``: what the run does when a follower's state stops coming (or its process ends)."""
 
 
 def agent_name(a: int) -> str:
@@ -77,12 +92,16 @@ class ClockOptions:
     """Steps per second to pace the run at (then W = 1), or None: as fast as it goes."""
     startup_timeout: float = STARTUP_TIMEOUT
     """Seconds the roll call may take."""
+    on_agent_loss: str = "stop"
+    """What a follower lost mid-run does: ``stop`` the run, or let it ``continue`` without it."""
 
     def __post_init__(self) -> None:
         if isinstance(self.window, bool) or not isinstance(self.window, int) or not 1 <= self.window <= MAX_WINDOW:
             raise ScenarioError("--window", f"must be in 1..{MAX_WINDOW}, found {self.window}")
         if self.rate is not None and not (math.isfinite(self.rate) and self.rate > 0):
             raise ScenarioError("--rate", f"must be a positive number of steps per second, found {self.rate}")
+        if self.on_agent_loss not in AGENT_LOSS:
+            raise ScenarioError("--on-agent-loss", f"must be one of {', '.join(AGENT_LOSS)}, found {self.on_agent_loss!r}")
         if not (math.isfinite(self.startup_timeout) and self.startup_timeout > 0):
             raise ScenarioError("--startup-timeout", f"must be a positive number of seconds, found "
                                 f"{self.startup_timeout}")
@@ -93,7 +112,8 @@ class ClockOptions:
 
     def argv(self) -> list[str]:
         """These options as ``poscon clock`` flags (what the launcher passes on)."""
-        out = ["--window", str(self.window), "--startup-timeout", repr(self.startup_timeout)]
+        out = ["--window", str(self.window), "--startup-timeout", repr(self.startup_timeout),
+               "--on-agent-loss", self.on_agent_loss]
         return out + (["--rate", repr(self.rate)] if self.rate is not None else [])
 
 
@@ -103,9 +123,10 @@ class Clock:
     def __init__(self, sc: Scenario, bus: Bus, run_id: str, T: int, seed: int | None, *, deadline: float,
                  options: ClockOptions = ClockOptions(), recorder: Recorder | None = None,
                  time: TimeSource = SYSTEM_TIME, on_progress: Callable[[int, int], None] | None = None,
-                 faults: FaultRealization | None = None) -> None:
+                 faults: FaultRealization | None = None, design: Design | None = None) -> None:
         """``faults``: the run's fault realization (``runtime.faults.run_realization``), given to
-        the recorder as well (a recorder made here gets it)."""
+        the recorder as well (a recorder made here gets it). ``design``: the run's, whose
+        followers' parts their Ready digests must match (None: not compared)."""
         self.sc, self.bus, self.run_id, self.T, self.seed = sc, bus, run_id, T, seed
         self.deadline, self.rate, self.startup_timeout = deadline, options.rate, options.startup_timeout
         self.window = options.grant_window
@@ -115,10 +136,42 @@ class Clock:
         self.shapes = self.recorder.shapes
         self.agents: tuple[int, ...] = (keys.LEADER_ID, *sc.ids)
         self.col = {a: c for c, a in enumerate(self.agents)}
-        self.sigma = switching_signal(sc, T, seed)
+        self.sigma = switching_signal(sc, T, seed, dtype=np.int16 if len(sc.graphs) < 2**15 else np.int64)
+        """sigma(k) of every step (int16: 2 bytes a step, a long run's largest array)."""
         self.faults = None if faults is None else PlannedFaults(faults, sc, T, self.sigma)
-        # which agents delivered each open step: a ring over the at most W open steps
         self.ring = MAX_WINDOW + 1
+        """Steps kept per open-step table (``got``, ``count``, ``recent``): more than any window."""
+        self.design = design
+        self.spans: list[list[int]] = [] if faults is None else [[i, a, b, 0, a + 1] for i, a, b in faults.absent.tolist()]
+        """[i, a, b, rejoined, excused from] per absence of follower i: from a to b (b = T: for good).
+        A planned crash files its row of step a and is excused from a + 1; a follower declared lost
+        (``--on-agent-loss continue``) is excused from a, b = T until it rejoins."""
+        self.on_loss = options.on_agent_loss
+        if self.on_loss == "continue" and self.faults is None:
+            # the links of a lost follower are dropped through the grants' masks: an empty plan's
+            from poscon.shared.model.fault_realization import realization_from_arrays
+            self.faults = PlannedFaults(realization_from_arrays({}, sc, self.sigma, source="no plan"), sc, T, self.sigma)
+        self.gone: set[int] = set()
+        """Followers declared lost and not back (``Grant.gone``)."""
+        self.recent: dict[int, np.ndarray] | None = None
+        if self.on_loss == "continue":
+            # the last MAX_WINDOW + 1 rows of every agent (x0 for the leader): what a lost
+            # follower's held state is computed from
+            self.recent = {a: np.zeros((self.ring, self.shapes.n0 if a == keys.LEADER_ID else self.shapes.row_width(a)))
+                           for a in self.agents}
+        self.held: dict[int, np.ndarray] = {}
+        """follower -> its record row of its absence's first step, as sent (what it resumes from)."""
+        self.held_nan: dict[int, np.ndarray] = {}
+        """The same with u = NaN: its record row at every step it is absent."""
+        self.rejoin_ready: set[int] = set()
+        self.declared: set[int] = set()
+        """Followers ever declared lost (their absences go into the record as they pass)."""
+        self.waits: dict[int, tuple[int, tuple[int, ...]]] = {}
+        """follower -> (k, js): the step it last said it was stuck at, and whose states it waited for."""
+        self.lost_seen: dict[tuple[int, int], set[int]] = {}
+        """(k, follower) -> the in-neighbours it reported lost at step k (recent steps only)."""
+        self._digests: dict[int, tuple[tuple[str, str], ...]] = {}
+        # which agents delivered each open step: a ring over the at most W open steps
         self.got = np.zeros((self.ring, len(self.agents)), dtype=bool)
         self.count = np.zeros(self.ring, dtype=np.int64)
         self.full = len(self.agents)
@@ -153,6 +206,8 @@ class Clock:
         for a in self.sc.ids:
             self.bus.subscribe(keys.record(rid, a), partial(self._on_record, a))
         self.bus.subscribe_keyed(keys.ready_sub(rid), self._on_ready)
+        rejoiners = self.sc.ids if self.on_loss == "continue" else {s[0] for s in self.spans}
+        self.rejoin_pub = {i: self.bus.publisher(keys.rejoin(rid, i)) for i in rejoiners}
         self.bus.subscribe_keyed(keys.report_sub(rid), self._on_report)
         self.bus.token(keys.alive_clock(rid))
         self.bus.watch(keys.alive_sub(rid), self._on_alive)
@@ -189,6 +244,8 @@ class Clock:
                 self._maybe_start()
             else:
                 self.present.discard(who)
+                if self._planned_leave(who):
+                    return  # its crash: the plan excuses it
                 if not self.done:
                     s = self.last_complete + 1
                     when = f"at step {s}" if self.started else "during the roll call"
@@ -198,10 +255,136 @@ class Clock:
     def _on_ready(self, key: str, payload: bytes) -> None:
         got = self._agent_message("ready", codec.decode_ready, key, payload)
         if got is not None:
+            a, m = got
             with self.lock:
-                if got[0] in self.col:
-                    self.ready.add(got[0])
+                if a not in self.col:
+                    self.drops.add("wrong_sender")  # no such agent in this run
+                    return
+                if self.started and not m.rejoin:
+                    self.drops.add("duplicate")  # the roll call is over: a Ready now changes nothing
+                    return
+                if not self._digest_ok(a, m):
+                    return
+                if m.rejoin and not self.started:
+                    self._abort(f"{agent_name(a)} asked to rejoin (--rejoin) during the roll call: a run "
+                                "that has not started is joined without --rejoin", agent_name(a))
+                elif m.rejoin:
+                    self.rejoin_ready.add(a)
+                    self._maybe_rejoin(a)
+                else:
+                    self.ready.add(a)
                     self._maybe_start()
+
+    def _expected_digest(self, a: int) -> tuple[tuple[str, str], ...]:
+        d = self._digests.get(a)
+        if d is None:
+            gains = self.design.for_follower(a) if self.design is not None and a != keys.LEADER_ID else None
+            d = self._digests[a] = experiment_digest(self.sc, steps=self.T, seed=self.seed, run_id=self.run_id,
+                                                     protocol=VERSION, gains=gains,
+                                                     mu=None if gains is None else self.design.mu)
+        return d
+
+    def _digest_ok(self, a: int, m: Ready) -> bool:
+        """Whether agent a computes the clock's experiment; if not, the roll call is aborted
+        naming it and what differs. Lock held."""
+        theirs = m.digest if self.design is not None or a == keys.LEADER_ID else tuple(
+            kv for kv in m.digest if kv[0] != "design")
+        diff = differences(self._expected_digest(a), theirs)
+        if not diff:
+            return True
+        self.drops.add("digest")
+        if self.started:  # a rejoin of another experiment: refused, the run goes on
+            return False
+        what = {"design": "its gains or mu (design.json)", "scenario": "its scenario", "steps": "its --steps",
+                "seed": "its --seed", "run": "its run id", "protocol": "its protocol version"}
+        self._abort(f"{agent_name(a)} refused at the roll call: {', '.join(what.get(d, d) for d in diff)} "
+                    f"differ{'s' if len(diff) == 1 else ''} from the clock's (experiment digest items: "
+                    f"{', '.join(diff)})", agent_name(a))
+        return False
+
+    # -- crashes and rejoins -------------------------------------------------------------------
+
+    def _planned_leave(self, a: int) -> bool:
+        """Whether agent a's token may go: a planned absence of it has not ended. Lock held."""
+        return (self.on_loss == "continue" and a != keys.LEADER_ID) or any(
+            i == a and self.last_complete < b and not back for i, _, b, back, _ in self.spans)
+
+    def _excused(self, k: int) -> int:
+        """How many followers are absent at step k after their row of the absence's first step."""
+        return len(self._excused_ids(k)) if self.spans else 0
+
+    def _excused_ids(self, k: int) -> list[int]:
+        # b = T: absent to the end, the final step T included (no one files its row T)
+        return [i for i, _, b, _, ex in self.spans if ex <= k < (b if b < self.T else self.T + 1)]
+
+    def _cap(self, upto: int) -> int:
+        """upto, or less: no step at which a crashed follower resumes before it has rejoined."""
+        for i, _, b, back, _ in self.spans:
+            if not back and b < self.T:
+                upto = min(upto, b - 1)
+        return upto
+
+    def _maybe_rejoin(self, a: int) -> None:
+        """Tell follower a where to resume once its rejoin Ready is in and its token seen. Lock held."""
+        if a not in self.rejoin_ready or a not in self.present:
+            return
+        for span in self.spans:
+            i, start, b, back, ex = span
+            if i == a and not back and ex == start and b == self.T:  # declared lost: back after what was granted
+                b = span[2] = self.upto + 1
+                self.faults.back(a, b)
+                self.gone.discard(a)
+            if i == a and not back and b < self.T and self.last_complete >= start and a in self.held:
+                span[3] = 1
+                self.rejoin_ready.discard(a)
+                self.rejoin_pub[a].put(codec.encode(Rejoin(run_id=self.run_id, sender=a, step=b, row=self.held[a])))
+                if self.started:
+                    self._grant()
+                return
+
+    def _declare_lost(self, i: int, s: int) -> None:
+        """``--on-agent-loss continue``: follower i, whose row of step s is missing past the
+        deadline, is absent from s on, held at the state its step s - 1 led to. Lock held."""
+        if self.design is None:
+            self._abort(f"{agent_name(i)} was lost at step {s}, and the clock has no design to hold its "
+                        "state with (--on-agent-loss continue needs --design)", agent_name(i))
+            return
+        from poscon.coordinator.runtime.held import held_row
+        from poscon.shared.model.graphs import neighbours
+
+        k = s - 1
+        p = int(self.sigma[k])
+        cut = {int(j) for j, r in self.faults.real.dropped(k).tolist() if r == i} if self.faults is not None else set()
+        cut |= set(self._excused_ids(k)) | self.lost_seen.get((k, i), set())
+        used = [j for j in neighbours(self.sc.graphs[p], i) if j not in cut]
+        wsl = {j: self.shapes.row_slices(j).w for j in used if j != keys.LEADER_ID}
+        nbr_w = [self.recent[j][k % self.ring] if j == keys.LEADER_ID else self.recent[j][k % self.ring][wsl[j]]
+                 for j in used]
+        row = held_row(self.sc, self.shapes, self.design.for_follower(i), self.design.mu, i,
+                       self.recent[i][k % self.ring], nbr_w)
+        self.held[i] = row
+        nan = row.copy()
+        nan[self.shapes.row_slices(i).u] = np.nan
+        self.held_nan[i] = nan
+        self.spans.append([i, s, self.T, 0, s])
+        self.faults.lose(i, s)
+        self.gone.add(i)
+        self.declared.add(i)
+
+    def _hold(self, fid: int, first: int, rows: np.ndarray) -> np.ndarray:
+        """rows of follower fid, with u = NaN in the row of an absence's first step (kept as held)."""
+        for i, a, b, _, ex in self.spans:
+            if i == fid and ex > a and first <= a < first + len(rows):
+                row = rows[a - first]
+                self.held[fid] = row.copy()
+                nan = row.copy()
+                nan[self.shapes.row_slices(fid).u] = np.nan
+                self.held_nan[fid] = nan
+                rows = rows.copy()
+                rows[a - first] = nan
+                if self.rejoin_ready:
+                    self._maybe_rejoin(fid)
+        return rows
 
     def _maybe_start(self) -> None:
         if self.started or self.error is not None:
@@ -224,6 +407,8 @@ class Clock:
         first = self.last_complete + 1
         if self.faults is not None:
             upto = self.faults.limit(first, upto)
+            if self.spans:
+                upto = self._cap(upto)
         if upto <= self.upto and self.grants_sent and not again:
             return
         self.t_grant = self.time.monotonic()
@@ -236,7 +421,8 @@ class Clock:
         self.upto = upto
         self.grants_sent += 1
         self.grant_pub.put(codec.encode(Grant(run_id=self.run_id, upto=upto, first=first, sigma=sig,
-                                              window=self.window, drops=drops, delays=delays)))
+                                              window=self.window, drops=drops, delays=delays,
+                                              gone=tuple(sorted(self.gone)))))
 
     def _take(self, a: int, s: int) -> bool:
         """Whether agent a's state of step s belongs to the run (else it is counted). Lock held."""
@@ -261,15 +447,49 @@ class Clock:
         else:
             for i in keep:
                 store(first + i, rows[i:i + 1])
+        if self.recent is not None:
+            for i in keep:
+                self.recent[a][(first + i) % self.ring] = rows[i]
         s = self.last_complete + 1
-        if s <= self.T and self.count[s % self.ring] == self.full:
+        if s <= self.T and self.count[s % self.ring] == self.full - self._excused(s):
             self._completed()
 
     def _on_record(self, fid: int, payload: bytes) -> None:
         m = codec.decode_or_drop(self.drops, codec.decode_record_block, payload, self.shapes, self.run_id, fid)
         if m is not None:
             with self.lock:
-                self._file(fid, m.first, m.rows, partial(self.recorder.add_rows, fid))
+                if m.wait is not None:
+                    self.waits[fid] = m.wait
+                if m.lost and self.error is None and self._fresh(fid, m.first, len(m.rows)):
+                    # before the rows: a step's losses are in the record before the step completes
+                    self._file_losses(fid, m.lost)
+                rows = self._hold(fid, m.first, m.rows) if self.spans else m.rows
+                self._file(fid, m.first, rows, partial(self.recorder.add_rows, fid))
+
+    def _fresh(self, a: int, first: int, n: int) -> bool:
+        """Whether rows first .. first+n-1 of agent a would all be taken (none held already, none
+        beyond every grant): a block of the agent's own, not a replay or a forgery. Lock held."""
+        c = self.col[a]
+        return all(self.last_complete < s <= self.upto and not self.got[s % self.ring, c]
+                   for s in range(first, first + n))
+
+    def _file_losses(self, fid: int, lost: tuple[tuple[int, int], ...]) -> None:
+        """The links follower fid gave up on, into the record: only steps still open to a loss
+        (a step's losses come no later than the follower's next row) and real in-links of it at
+        that step, so a forged block adds no phantom drop. Lock held."""
+        from poscon.shared.model.graphs import neighbours
+
+        rows = []
+        for k, j in lost:
+            if self.last_complete <= k <= min(self.upto, self.T - 1) and \
+                    j in neighbours(self.sc.graphs[int(self.sigma[k])], fid):
+                rows.append((k, j, fid))
+                if self.recent is not None:
+                    self.lost_seen.setdefault((k, fid), set()).add(j)
+            else:
+                self.drops.add("wrong_step")
+        if rows:
+            self.recorder.add_faults(drops=np.array(rows, dtype=np.int64))
 
     def _on_leader(self, payload: bytes) -> None:
         b = codec.decode_or_drop(self.drops, codec.decode_leader_block, payload, self.shapes, self.run_id)
@@ -280,10 +500,18 @@ class Clock:
     def _completed(self) -> None:
         """Advance last_complete over every complete step; grant or finish. Caller holds the lock."""
         k = self.last_complete
-        while k < self.T and self.count[(k + 1) % self.ring] == self.full:
+        while k < self.T and self.count[(k + 1) % self.ring] == self.full - self._excused(k + 1):
             k += 1
             self.count[k % self.ring] = 0
             self.got[k % self.ring] = False
+            if self.spans:
+                for i in self._excused_ids(k):  # absent: its held row (the simulator's record)
+                    self.recorder.add_rows(i, k, self.held_nan[i][None])
+                    if i in self.declared and k < self.T:  # a planned absence is in the realization
+                        self.recorder.add_faults(absent=np.array([[i, k, k + 1]], dtype=np.int64))
+            if self.lost_seen and k % self.ring == 0:
+                for key in [key for key in self.lost_seen if key[0] < k - self.ring]:
+                    del self.lost_seen[key]
         self.last_complete = k
         self.last_progress = self.time.monotonic()
         if k == self.T:
@@ -295,8 +523,8 @@ class Clock:
             self.wake.set()  # the main thread paces the grants
         elif self.last_complete + self.window - self.upto >= self.half:
             self._grant()
-        if self.recorder.sink is not None:
-            self.wake.set()  # the main thread feeds the sink
+        if self.recorder.wants(k - 1):
+            self.wake.set()  # the main thread feeds the sink, or streams the record to disk
 
     def _on_report(self, key: str, payload: bytes) -> None:
         got = self._agent_message("report", codec.decode_report, key, payload)
@@ -304,6 +532,8 @@ class Clock:
             with self.lock:
                 if got[0] in self.col:
                     self.reports[got[0]] = got[1].dropped
+                else:
+                    self.drops.add("wrong_sender")
             self.wake.set()
 
     # -- main thread ---------------------------------------------------------------------------
@@ -348,7 +578,9 @@ class Clock:
                 self._check(now)
             done, over = self.done, self.done or self.error is not None
             lc = self.last_complete
-        self.recorder.completed(lc)
+        # one step held back while the run goes: a follower's link losses of step k come with its
+        # row of step k + 1, and the recorder writes no fault row of a step it has passed
+        self.recorder.completed(lc if over else lc - 1)
         if self.on_progress is not None and self.started and (done or now - self.last_report > PROGRESS_PERIOD):
             self.on_progress(lc, self.T)
             self.last_report = now
@@ -361,15 +593,47 @@ class Clock:
                 self._abort_roll_call()
         elif self.last_complete < self.upto and now >= self.last_progress + self.deadline:
             s = self.last_complete + 1
-            missing = [a for a in self.agents if not self.got[s % self.ring, self.col[a]]]
+            away = self._excused_ids(s)
+            missing = [a for a in self.agents if not self.got[s % self.ring, self.col[a]] and a not in away]
+            # a follower stuck at s - 1 said whose states it waits for; one that said nothing is
+            # gone (dead, frozen, or cut off from the clock)
+            stuck = {a: self.waits[a][1] for a in missing if a in self.waits and self.waits[a][0] == s - 1}
+            silent = [a for a in missing if a not in stuck and a != keys.LEADER_ID]
+            if self.on_loss == "continue" and silent and keys.LEADER_ID not in missing and s >= 1:
+                for a in silent:
+                    self._declare_lost(a, s)
+                self.last_progress = now
+                if self.error is None:
+                    self._grant(again=True)  # the others learn it at once: masks and ``gone``
+                    if self.count[s % self.ring] == self.full - self._excused(s):
+                        self._completed()
+                return
             names = ", ".join(agent_name(a) for a in missing)
+            why = "".join(f"; {agent_name(a)} waits for the state of step {s - 1} of "
+                          f"{', '.join(agent_name(j) for j in js)} ({', '.join(f'link {j} -> {a}' for j in js)} "
+                          "does not deliver: cut, or its sender gone?)" for a, js in stuck.items() if js)
+            hint = " (--link-timeout S lets a follower go on without a link that does not deliver)" if (
+                self.on_loss == "continue" and stuck and not silent) else ""
+            culprit = silent[0] if silent else (missing[0] if missing else None)
             self._abort(f"step {s} did not complete within {self.deadline:g} s: "
-                        f"no state from {names}", agent_name(missing[0]) if missing else None)
+                        f"no state from {names}{why}{hint}", None if culprit is None else agent_name(culprit))
         elif self.rate is not None and self.last_complete == self.upto and now >= self._due():
             self._grant()
             self.last_progress = now
+        elif self._rejoin_overdue(now):
+            pass
         elif now >= self.t_grant + heartbeat_period(self.deadline):
             self._grant(again=True)
+
+    def _rejoin_overdue(self, now: float) -> bool:
+        """Abort if the run waits at a crashed follower's resume step longer than a roll call may take."""
+        if not self.spans or self.last_complete != self.upto or now < self.last_progress + self.startup_timeout:
+            return False
+        late = [i for i, _, b, back, _ in self.spans if not back and b == self.upto + 1]
+        if late:
+            self._abort(f"{agent_name(late[0])} did not rejoin at step {self.upto + 1} within "
+                        f"{self.startup_timeout:g} s of its planned restart", agent_name(late[0]))
+        return bool(late)
 
     def _abort_roll_call(self) -> None:
         absent = [a for a in self.agents if a not in self.present]

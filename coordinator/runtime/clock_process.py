@@ -46,6 +46,9 @@ def clock_parser(prog: str = "poscon clock") -> argparse.ArgumentParser:
     p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
                    help="fault plan (TOML [[fault]] tables) to apply, instead of the scenario's own; "
                         "followers need --delays if it delays links")
+    p.add_argument("--on-agent-loss", choices=("stop", "continue"), default="stop",
+                   help="a follower whose state stops coming past the deadline: stop the run (default), or "
+                        "continue without it (its links dropped, its state held; it may rejoin with --rejoin)")
     p.add_argument("--progress", action="store_true", help="print 'progress K T' lines on stdout")
     add_runtime_args(p)
     add_rerun_args(p)
@@ -82,13 +85,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     from poscon.shared.model.gains import read_design
     from poscon.shared.model.load import load_scenario
     from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
+    from poscon.shared.transport.acl import CLOCK
     from poscon.shared.transport.zenoh_bus import open_bus
 
     opts = runtime_options(args)
     prepare_runtime_process(opts)  # before zenoh and Rerun start threads: they inherit the policy
     sc = load_scenario(args.scenario)
+    acl = None
+    if opts.secure is not None:
+        from poscon.coordinator.security.certs import check_identity
+        from poscon.shared.transport.acl import run_acl
+        from poscon.shared.transport.zenoh_bus import log_link_rejections
+
+        check_identity(opts.secure, CLOCK)  # a bad certificate: exit 2 naming the file, nothing opened
+        acl = run_acl(sc, opts.run_id, router="clock" if opts.mode == "router" else None)
+        log_link_rejections()  # a stranger's refused handshakes show in the clock's log
     T = planned_steps(sc, args.steps)
-    pacing = ClockOptions(window=args.window, rate=args.rate, startup_timeout=args.startup_timeout)
+    pacing = ClockOptions(window=args.window, rate=args.rate, startup_timeout=args.startup_timeout,
+                          on_agent_loss=args.on_agent_loss)
     plan = run_plan(sc, args.faults)
     faults = None if plan is None else run_realization(plan, sc, T, args.seed)
     if args.design is not None:
@@ -100,19 +114,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     sink = open_sink(options_from_args(args, out), sc, design,
                      {"scenario": sc.name, "N": sc.N, "mu": design.mu, "controller": sc.controller,
                       "run_id": opts.run_id, "steps": T})
-    recorder = Recorder(sc, T, sink, faults=faults)
+    recorder = Recorder(sc, T, sink, faults=faults, out=out, design=design, seed=args.seed)  # streams to out
     stop = threading.Event()
     failures: list[str] = []
     try:
         with SignalStop(stop) as sig:
-            with open_bus(opts) as bus:
+            with open_bus(opts, identity=CLOCK, acl=acl) as bus:
                 print(f"listening {' '.join(opts.listen) or '-'}", flush=True)
                 if sink is not None:
                     # the agents start now: Rerun's start-up (import, connect) overlaps theirs, not step 0
                     sink.ready(SINK_READY_WAIT)
                 clock = Clock(sc, bus, opts.run_id, T, args.seed, deadline=opts.deadline, options=pacing,
                               recorder=recorder, on_progress=_print_progress if args.progress else None,
-                              faults=faults)
+                              faults=faults, design=design)
                 sig.also_wake(clock.wake)
                 clock.start()
                 quiet_gc()

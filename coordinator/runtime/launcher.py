@@ -17,6 +17,11 @@ socket or free loopback port, all connect to the clock, gossip links them direct
 Zenoh 1.9); ``router`` -- the clock's session is a router and every agent a client of it.
 Each run has a unique run id (in every key and payload), so two runs side by side never mix.
 
+Faults: the clock realizes the plan and sends link faults with its grants; each follower carries
+out its own crashes and freezes (``agent_fault_argv``: ``--crash-at``, ``--freeze-at``), and a
+follower killed by its planned crash is started again with ``--rejoin`` when the plan restarts it.
+``--link-timeout S`` is passed to every follower.
+
 Nothing is left behind: Ctrl-C or SIGTERM of the launcher asks the clock to stop (it sends End and
 writes the partial record), then terminates and finally kills the process group, each step bounded
 by the deadline; the children also get SIGTERM if the launcher itself dies (PR_SET_PDEATHSIG).
@@ -52,6 +57,7 @@ from poscon.shared.wire.messages import STARTUP_TIMEOUT
 
 if TYPE_CHECKING:  # the run's modules load numpy: imported when a run is planned, so --help is instant
     from poscon.coordinator.runtime.clock import ClockOptions
+    from poscon.shared.model.faults import FaultPlan
     from poscon.shared.model.scenario import Scenario
 
 LISTEN_TIMEOUT = 30.0
@@ -84,11 +90,16 @@ class RunPlan:
     rerun_argv: tuple[str, ...]
     quiet: bool
     transport: str = DEFAULT_TRANSPORT
-    """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports."""
+    """``unix``: Unix-domain sockets in a private directory; ``tcp``: loopback TCP ports; ``tls``:
+    loopback TLS ports with mutual authentication (``--secure DIR``)."""
     faults: Path | None = None
     """The fault plan file the clock applies (absolute), or None: the scenario's own, if any."""
     delays: bool = False
     """Whether the run's plan delays links (the followers then keep earlier states: ``--delays``)."""
+    fault_plan: FaultPlan | None = None
+    """The run's plan (given or the scenario's): the crashes and freezes the followers carry out."""
+    link_timeout: float | None = None
+    """``--link-timeout``: seconds a follower waits for a neighbour state before it goes on without."""
 
     @property
     def run_id(self) -> str:
@@ -128,6 +139,12 @@ class Launch:
         self.py = [sys.executable, "-m", "poscon.coordinator.cli"]
         self.sock_dir: Path | None = None
         """Private directory of the run's Unix sockets (``--transport unix``), removed at the end."""
+        from poscon.coordinator.runtime.faults import crashers, restarts
+        self.restarts = restarts(plan.fault_plan, plan.steps)
+        """follower -> the steps at which the plan restarts it after a crash, in order."""
+        self.crashers = crashers(plan.fault_plan, plan.steps)
+        """The followers the plan crashes: their SIGKILL is no failure."""
+        self.endpoint: str | None = None
 
     def _endpoint(self, name: str) -> str:
         """A fresh listening endpoint for process ``name``."""
@@ -141,7 +158,7 @@ class Launch:
                     raise RunError(f"cannot create a directory for the run's Unix sockets ({e}); "
                                    "use --transport tcp") from None
             return f"unixsock-stream/{self.sock_dir / name}.sock"
-        return f"tcp/127.0.0.1:{_free_port()}"
+        return f"{'tls' if self.plan.transport == 'tls' else 'tcp'}/127.0.0.1:{_free_port()}"
 
     def cleanup(self) -> None:
         if self.sock_dir is not None:
@@ -171,13 +188,17 @@ class Launch:
         pl = self.plan
         for attempt in range(PORT_ATTEMPTS):
             ep = self._endpoint(f"clock{attempt}")
-            argv = ["clock", pl.scenario_arg, "--design", str(pl.out / "design.json"), "--out", str(pl.out),
+            argv = ["clock", self.scenario_for("clock"), "--design", self.design_for("clock"), "--out", str(pl.out),
                     "--progress", *pl.pacing.argv(), *(["--faults", str(pl.faults)] if pl.faults else []),
                     *self._common(listen=(ep,), mode="router" if pl.mode == "router" else "peer"), *pl.rerun_argv]
             if self.pgid is not None:  # a previous attempt failed: start a fresh group
                 self.pgid = None
             clock = self._spawn("clock", argv, stdout=subprocess.PIPE)
+            end = time.monotonic() + LISTEN_TIMEOUT
             line = self._read_line(clock, LISTEN_TIMEOUT)
+            while line is not None and not line.startswith("listening") and time.monotonic() < end:
+                print(line, file=sys.stderr)  # Zenoh's own log (a --secure clock's TLS refusals) is on stdout
+                line = self._read_line(clock, max(0.0, end - time.monotonic()))
             if line is not None and line.startswith("listening"):
                 return ep
             clock.wait(timeout=5)
@@ -203,20 +224,54 @@ class Launch:
         finally:
             sel.close()
 
+    def _net(self, name: str) -> list[str]:
+        """The network flags of agent ``name``."""
+        pl = self.plan
+        # a peer must listen where the others reach it (no relaying since Zenoh 1.9); with
+        # tcp the agent picks a free port itself, a socket path is chosen here
+        listen = (self._endpoint(name),) if pl.mode != "router" and pl.transport == "unix" else ()
+        return self._common(connect=(self.endpoint,), mode="client" if pl.mode == "router" else "peer", listen=listen)
+
+    def scenario_for(self, name: str) -> str:
+        """The scenario argument of process ``name`` (``clock``, ``leader``, ``follower I``): here
+        the same for all; a placement over hosts gives each host's own copy."""
+        return self.plan.scenario_arg
+
+    def design_for(self, name: str) -> str:
+        """The design.json process ``name`` reads."""
+        return str(self.plan.out / "design.json")
+
+    def follower_argv(self, fid: int, resume: int = 0) -> list[str]:
+        """The ``poscon follower`` command line of follower fid (``resume`` > 0: its restart)."""
+        from poscon.coordinator.runtime.faults import agent_fault_argv
+
+        pl = self.plan
+        tag = f"follower{fid}" + (f"-{resume}" if resume else "")
+        name = f"follower {fid}"
+        return ["follower", self.scenario_for(name), "--id", str(fid), "--design", self.design_for(name),
+                *(["--delays"] if pl.delays else []),
+                *(["--link-timeout", repr(pl.link_timeout)] if pl.link_timeout is not None else []),
+                *agent_fault_argv(pl.fault_plan, pl.steps, fid, resume), *(["--rejoin"] if resume else []),
+                *self._net(tag)]
+
     def start_agents(self, endpoint: str) -> None:
         pl = self.plan
-
-        def net(name: str) -> list[str]:
-            # a peer must listen where the others reach it (no relaying since Zenoh 1.9); with
-            # tcp the agent picks a free port itself, a socket path is chosen here
-            listen = (self._endpoint(name),) if pl.mode != "router" and pl.transport == "unix" else ()
-            return self._common(connect=(endpoint,), mode="client" if pl.mode == "router" else "peer", listen=listen)
-
-        self._spawn("leader", ["leader", pl.scenario_arg, *net("leader")])
-        design = str(pl.out / "design.json")
+        self.endpoint = endpoint
+        self._spawn("leader", ["leader", self.scenario_for("leader"), *self._net("leader")])
         for f in pl.sc.followers:
-            self._spawn(f"follower {f.id}", ["follower", pl.scenario_arg, "--id", str(f.id), "--design", design,
-                                             *(["--delays"] if pl.delays else []), *net(f"follower{f.id}")])
+            self._spawn(f"follower {f.id}", self.follower_argv(f.id))
+
+    def _restart_crashed(self) -> None:
+        """Start again every follower its planned crash killed (SIGKILL) that the plan restarts."""
+        for fid, resumes in self.restarts.items():
+            name = f"follower {fid}"
+            p = self.procs.get(name)
+            if resumes and p is not None and p.poll() == -signal.SIGKILL:
+                self._spawn(name, self.follower_argv(fid, resumes.pop(0)))
+
+    def _planned_exit(self, name: str, p: subprocess.Popen) -> bool:
+        """Whether an agent's exit is its planned crash (SIGKILL of a follower with a crash)."""
+        return name.startswith("follower ") and p.returncode == -signal.SIGKILL and int(name.split()[1]) in self.crashers
 
     # -- run -----------------------------------------------------------------------------------
 
@@ -239,7 +294,9 @@ class Launch:
                         sel.unregister(clock.stdout)
                         break
                     line = raw.decode(errors="replace").strip()
-                    if line.startswith("progress ") and not pl.quiet:
+                    if not line.startswith(("progress ", "done ")):
+                        print(line, file=sys.stderr)  # Zenoh's log lines (TLS refusals under --secure)
+                    elif line.startswith("progress ") and not pl.quiet:
                         k, T = (int(v) for v in line.split()[1:3])
                         now = time.monotonic()
                         if tty:
@@ -251,8 +308,11 @@ class Launch:
                     if tty and not pl.quiet:
                         print(file=sys.stderr)
                     return clock.returncode
-                if agent_died_at is None and any(p.poll() not in (None, 0) for n, p in self.procs.items()
-                                                 if n != "clock"):
+                if self.restarts:
+                    self._restart_crashed()
+                if agent_died_at is None and pl.pacing.on_agent_loss == "stop" and any(
+                        p.poll() not in (None, 0) and not self._planned_exit(n, p)
+                                                 for n, p in self.procs.items() if n != "clock"):
                     agent_died_at = time.monotonic()
                 # The clock notices a dead agent (liveliness) and ends the run; if it does not
                 # within the deadline, end it ourselves.
@@ -328,8 +388,14 @@ def run_parser() -> argparse.ArgumentParser:
                         "or tcp (loopback ports)")
     add_process_args(p)
     p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
-                   help="fault plan (TOML [[fault]] tables: drop, bernoulli, gilbert, delay) sent with the "
-                        "clock's grants, instead of the scenario's own; equals poscon simulate --faults PLAN")
+                   help="fault plan (TOML [[fault]] tables: drop, bernoulli, gilbert, delay, crash, freeze), "
+                        "instead of the scenario's own; equals poscon simulate --faults PLAN")
+    p.add_argument("--on-agent-loss", choices=("stop", "continue"), default="stop",
+                   help="a follower lost mid-run (its state missing past the deadline, or its process gone): "
+                        "stop the run (default), or continue without it, its links dropped and its state held")
+    p.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                   help="a follower goes on without a neighbour state that has not come S seconds after it "
+                        "could use it (recorded as a dropped link; replay with simulate --faults-from)")
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
     p.add_argument("--startup-timeout", type=float, default=STARTUP_TIMEOUT, metavar="S",
                    help=f"seconds to wait for every agent to be present (default {STARTUP_TIMEOUT:g})")
@@ -348,19 +414,30 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     sc = load_scenario(args.scenario)
     path = Path(args.scenario)
     scenario_arg = str(path.resolve()) if path.is_file() else args.scenario
+    from poscon.agents.process import check_link_timeout
+
     faults = run_plan(sc, args.faults)  # a bad plan names file, fault and field here, before any process
     runtime = RuntimeOptions(run_id=args.run_id or new_run_id(), deadline=float(args.deadline),
                              **process_kwargs(args))
-    pacing = ClockOptions(rate=args.rate, startup_timeout=float(args.startup_timeout),
+    pacing = ClockOptions(rate=args.rate, startup_timeout=float(args.startup_timeout), on_agent_loss=args.on_agent_loss,
                           **({} if args.window is None else {"window": args.window}))
     out = args.out if args.out is not None else Path("runs") / f"{sc.name}-{runtime.run_id}"
     options_from_args(args, out)  # the --rerun flags are the clock's: checked here first
+    transport = args.transport
+    if runtime.secure is not None:
+        from poscon.coordinator.security.certs import check_run
+        from poscon.shared.transport.acl import process_names
+
+        check_run(runtime.secure, process_names(sc))  # every certificate, before any process starts
+        transport = "tls"
     mode = args.mode if args.mode != "auto" else ("peer" if sc.N <= AUTO_PEER_MAX else "router")
+    delays = faults is not None and faults.has_delays
+    check_link_timeout(args.link_timeout, runtime.deadline, delays)
     return RunPlan(scenario_arg=scenario_arg, sc=sc, out=out.resolve(), steps=planned_steps(sc, args.steps),
                    seed=args.seed, pacing=pacing, runtime=runtime, mode=mode, rerun_argv=tuple(rerun_argv(args)),
-                   quiet=args.quiet, transport=args.transport,
+                   quiet=args.quiet, transport=transport,
                    faults=None if args.faults is None else args.faults.resolve(),
-                   delays=faults is not None and faults.has_delays)
+                   delays=delays, fault_plan=faults, link_timeout=args.link_timeout)
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
@@ -368,6 +445,10 @@ def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
         s = json.loads((plan.out / "summary.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         print(f"poscon run: no summary written (exit {rc}); run directory {plan.out}", file=sys.stderr)
+        return
+    if s.get("status") == "running":  # the clock's first summary: it never wrote its last one
+        print(f"poscon run: the clock ended before it finished its record (killed?): partial record, up to its last "
+              f"flush, in {plan.out} (every poscon command reads it as a run directory)", file=sys.stderr)
         return
     rt = s.get("runtime", {})
     step0 = rt.get("step0_wall_time")
@@ -405,17 +486,9 @@ def gains_hint(plan: RunPlan) -> str | None:
     return hint_for(plan.sc, design)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    t0 = time.time()
-    args = run_parser().parse_args(argv)
-    plan = plan_from_args(args)
-    plan.out.mkdir(parents=True, exist_ok=True)
-    from poscon.shared.theory.design import resolve_design  # coordinator side only: scipy lives here
-    from poscon.shared.model.gains import write_design
-    write_design(resolve_design(plan.sc), plan.out / "design.json")
-
-    launch = Launch(plan)
-    launch.t0 = t0
+def drive(launch: Launch) -> int:
+    """Start, watch and tear down ``launch`` under SIGINT/SIGTERM; returns the exit code (what
+    ``poscon run`` and ``poscon launch`` share)."""
     old = {}
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -439,6 +512,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(s, h)
     if launch.stop_signal is not None:
         rc = EXIT_INTERRUPTED
+    return rc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    t0 = time.time()
+    args = run_parser().parse_args(argv)
+    plan = plan_from_args(args)
+    plan.out.mkdir(parents=True, exist_ok=True)
+    from poscon.shared.theory.design import resolve_design  # coordinator side only: scipy lives here
+    from poscon.shared.model.gains import write_design
+    write_design(resolve_design(plan.sc), plan.out / "design.json")
+
+    launch = Launch(plan)
+    launch.t0 = t0
+    rc = drive(launch)
     print_summary(plan, t0, rc)
     if rc not in (EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID):
         rc = EXIT_FAILED

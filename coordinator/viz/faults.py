@@ -10,7 +10,9 @@ The fault record of a run (``model.fault_realization``; the ``fault_*`` arrays o
 
 ``FaultRecord(arrays).block(first, stop)`` cuts it into the ``BlockFaults`` of one ``log_block``
 call. The recorder of a live run and ``poscon replay`` both feed the sink this way, so a replay
-shows what the live view showed. ``RerunSink.mark_link`` (a link's state from a step on) and
+shows what the live view showed; a live run's record also takes the faults found as it goes
+(``FaultRecord.add``: links lost, followers absent, merged as ``record.faultlog`` says) and cuts
+the same rows per chunk of its streamed record (``FaultRecord.pieces``). ``RerunSink.mark_link`` (a link's state from a step on) and
 ``RerunSink.fault_event`` (a line for what the record does not hold: a freeze, a late message)
 add to it.
 
@@ -28,11 +30,13 @@ Importing this module imports numpy only.
 
 from __future__ import annotations
 
+import threading
 from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from poscon.shared.model.fault_realization import complete_record
+from poscon.shared.model.fault_realization import RECORD_KEYS, complete_record
+from poscon.shared.record import faultlog
 
 NO_GRAPH = -1
 """sigma of the final step T in ``log_block``: no graph is used there (nor drawn)."""
@@ -69,23 +73,58 @@ class BlockFaults(NamedTuple):
 
 
 class FaultRecord:
-    """A run's fault record, cut into the ``BlockFaults`` of consecutive ``log_block`` calls."""
+    """A run's fault record, cut into the ``BlockFaults`` of consecutive ``log_block`` calls: the
+    planned rows given at construction and the rows found as the run goes (``add``: links lost,
+    followers absent), merged (``record.faultlog``: sorted, unique, touching absences one)."""
 
-    def __init__(self, arrays: Mapping[str, np.ndarray]) -> None:
-        drops, delays, absent = (np.asarray(a, dtype=np.int64) for a in complete_record(arrays).values())
+    def __init__(self, arrays: Mapping[str, np.ndarray] | None = None) -> None:
+        drops, delays, absent = (np.asarray(a, dtype=np.int64) for a in complete_record(arrays or {}).values())
         self.drops = drops[np.argsort(drops[:, 0], kind="stable")]
         self.delays = delays[np.argsort(delays[:, 0], kind="stable")]
         self.absent = absent.reshape(-1, 3)
+        self.found = _EMPTY3
+        """Drop rows given to ``add`` (sorted, unique), of the steps not yet forgotten."""
+        self._lock = threading.Lock()
+        """``add`` (the clock's callbacks) and ``forget`` (its main thread) both replace ``found``."""
+
+    def add(self, drops: np.ndarray | None = None, absent: np.ndarray | None = None) -> None:
+        """Drop rows [k, j, i] and absence rows [i, start, stop] found during the run."""
+        d, a = faultlog.rows3(drops), faultlog.rows3(absent)
+        with self._lock:
+            if len(d):
+                self.found = faultlog.merge_drops(self.found, d)
+            if len(a):
+                self.absent = faultlog.merge_absent(self.absent, a)
+
+    def forget(self, before: int) -> None:
+        """Let go of the found drop rows of steps < before (every reader is past them)."""
+        with self._lock:
+            if len(self.found) and self.found[0, 0] < before:
+                self.found = self.found[np.searchsorted(self.found[:, 0], before):]
+
+    def _drops(self, first: int, stop: int) -> np.ndarray:
+        d = faultlog.steps_in(self.drops, first, stop)
+        f = faultlog.steps_in(self.found, first, stop)
+        return faultlog.merge_drops(d, f) if len(f) else d
 
     def block(self, first: int, stop: int) -> BlockFaults | None:
         """The faults of steps first .. stop-1, or None when there are none (log_block's default)."""
-        dk, ek = self.drops[:, 0], self.delays[:, 0]
-        d = self.drops[np.searchsorted(dk, first):np.searchsorted(dk, stop)]
-        e = self.delays[np.searchsorted(ek, first):np.searchsorted(ek, stop)]
+        d = self._drops(first, stop)
+        e = faultlog.steps_in(self.delays, first, stop)
         a = self.absent[(self.absent[:, 1] < stop) & (self.absent[:, 2] >= first)]
         if not (len(d) or len(e) or len(a)):
             return None
         return BlockFaults(d, e, a)
+
+    def pieces(self, first: int, stop: int) -> BlockFaults:
+        """The record of steps first .. stop-1 alone: drops and delays of those steps, absences cut
+        to them (what one chunk of a streamed record holds)."""
+        return BlockFaults(self._drops(first, stop), faultlog.steps_in(self.delays, first, stop),
+                           faultlog.clip_absent(self.absent, first, stop))
+
+    def record(self) -> dict[str, np.ndarray]:
+        """The whole record form (``RECORD_KEYS``) of the rows not forgotten (absences uncut)."""
+        return dict(zip(RECORD_KEYS, (self._drops(0, np.iinfo(np.int64).max), self.delays, self.absent)))
 
 
 def checked(faults: BlockFaults) -> BlockFaults:

@@ -13,6 +13,8 @@ Pure argparse, no zenoh at import, so ``--help`` stays instant (zenoh is loaded 
     --pin-threads B   on | off: keep a Python thread state on each zenoh thread (default on)
     --zenoh-set P=V   (repeatable) set Zenoh config path P to the JSON5 value V, over the config
                       file and poscon's defaults (the endpoint flags still win)
+    --secure DIR      mutual TLS with the certificates in DIR (poscon certs) and the run's
+                      access-control list; endpoints must then be tls/HOST:PORT
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ def add_runtime_args(parser: argparse.ArgumentParser, *, run_id_required: bool =
 
 
 def add_process_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
-    """The knobs of one runtime process (--sched, --pin-threads, --zenoh-set): also what a
+    """The knobs of one runtime process (--sched, --pin-threads, --zenoh-set, --secure): also what a
     launcher takes once and passes on to every child (``process_kwargs``, ``RuntimeOptions.argv``)."""
     add_sched_arg(parser)
     parser.add_argument("--pin-threads", choices=("on", "off"), default="on",
@@ -53,6 +55,10 @@ def add_process_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) 
     parser.add_argument("--zenoh-set", action="append", default=[], metavar="PATH=VALUE",
                         help="set a Zenoh config path to a JSON5 value, over the config file and "
                              "the defaults (repeatable), e.g. transport/link/tx/lease=2000")
+    parser.add_argument("--secure", type=Path, default=None, metavar="DIR",
+                        help="mutual TLS with the certificates in DIR (made by poscon certs init) and an "
+                             "access-control list from the scenario: only the run's processes join, each "
+                             "speaks only on its own keys (see deploy/SECURITY.md)")
 
 
 def add_sched_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
@@ -70,7 +76,7 @@ def runtime_options(ns: argparse.Namespace) -> RuntimeOptions:
 def process_kwargs(ns: argparse.Namespace) -> dict[str, Any]:
     """The ``RuntimeOptions`` fields of ``add_process_args``'s flags in ``ns``."""
     return {"sched": ns.sched, "pin_threads": ns.pin_threads == "on",
-            "zenoh_set": tuple(_zenoh_pair(s) for s in ns.zenoh_set)}
+            "zenoh_set": tuple(_zenoh_pair(s) for s in ns.zenoh_set), "secure": ns.secure}
 
 
 def _zenoh_pair(item: str) -> tuple[str, str]:

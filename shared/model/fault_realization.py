@@ -356,8 +356,9 @@ def _decode(step_codes: np.ndarray, base: int) -> np.ndarray:
     return np.stack([step_codes // (base * base), step_codes // base % base, step_codes % base], axis=1)
 
 
-def _absences(plan: FaultPlan, T: int) -> np.ndarray:
-    """(A, 3) rows [i, start, stop] of every crash, cut to T and merged per follower."""
+def absences(plan: FaultPlan, T: int) -> np.ndarray:
+    """(A, 3) rows [i, start, stop] of every crash, cut to T and merged per follower (they depend on
+    the plan and T only: the launcher knows them before any realization)."""
     spans = sorted((f.agent, f.step, T if f.restart_after is None else min(f.step + f.restart_after, T))
                    for f in plan.faults if isinstance(f, Crash) and f.step < T)
     merged: list[list[int]] = []
@@ -377,7 +378,7 @@ def realize(plan: FaultPlan, sc: Scenario, sigma: np.ndarray, seed: int | None =
     if seed < 0:
         raise ScenarioError("seed", f"must be >= 0, found {seed}")
     drops, delays = _link_rows(plan, sc, sigma, seed)
-    absent = _absences(plan, len(sigma))
+    absent = absences(plan, len(sigma))
     base = _base(sc)
     if len(delays):
         used = ~np.isin(_step_codes(delays, base), _step_codes(drops, base)) & ~_touches(delays, absent)

@@ -25,19 +25,35 @@ def initial_states(sc: Scenario, seed: int | None = None) -> tuple[np.ndarray, d
     return np.array(x0, dtype=float), {k: np.array(v, dtype=float) for k, v in xs.items()}
 
 
-def switching_signal(sc: Scenario, steps: int | None = None, seed: int | None = None) -> np.ndarray:
-    """sigma(k) for k = 0..T-1 as indices into ``sc.graphs`` (int64 array of length T).
+SIGNAL_CHUNK = 1 << 16
+"""Steps of sigma made at a time: a long run's signal costs its own array, no temporaries of T."""
+
+
+def switching_signal(sc: Scenario, steps: int | None = None, seed: int | None = None,
+                     dtype: type = np.int64) -> np.ndarray:
+    """sigma(k) for k = 0..T-1 as indices into ``sc.graphs`` (an array of length T, int64 unless
+    ``dtype`` says otherwise: the clock of a long run keeps int16).
 
     periodic: order[(k // dwell) % len(order)]; sequence: the same over the explicit list;
-    random: each dwell block draws uniformly from ``order`` with ``default_rng([seed, 1])``.
+    random: each dwell block draws uniformly from ``order`` with ``default_rng([seed, 1])``
+    (drawn a chunk of blocks at a time from the one generator: the same values as one draw).
     """
     T = sc.steps if steps is None else steps
     sw = sc.switching
     idx = np.array([sc.graph_index(n) for n in sw.order], dtype=np.int64)
-    blocks = np.arange(T, dtype=np.int64) // sw.dwell
-    if sw.kind == "random":
-        rng = np.random.default_rng([sc.seed if seed is None else seed, 1])
-        nblocks = int(blocks[-1]) + 1 if T else 0
-        choice = idx[rng.integers(0, len(idx), nblocks)]
-        return choice[blocks]
-    return idx[blocks % len(idx)]
+    out = np.empty(T, dtype=dtype)
+    rng = np.random.default_rng([sc.seed if seed is None else seed, 1]) if sw.kind == "random" else None
+    drawn = np.empty(0, dtype=np.int64)  # the block choices drawn so far beyond the last chunk
+    first_block = 0
+    for a in range(0, T, SIGNAL_CHUNK):
+        blocks = np.arange(a, min(T, a + SIGNAL_CHUNK), dtype=np.int64) // sw.dwell
+        if rng is None:
+            out[a:a + len(blocks)] = idx[blocks % len(idx)]
+            continue
+        need = int(blocks[-1]) + 1 - first_block
+        if need > len(drawn):
+            drawn = np.concatenate([drawn, rng.integers(0, len(idx), need - len(drawn))])
+        out[a:a + len(blocks)] = idx[drawn[blocks - first_block]]
+        keep = int(blocks[-1]) - first_block  # the last block may go on into the next chunk
+        drawn, first_block = drawn[keep:], first_block + keep
+    return out

@@ -6,6 +6,12 @@ A run directory holds ``trajectory.npz`` (``record.trajectory``), ``design.json`
 ``run.rrd``. Each file is written atomically (``shared.atomic``). A run under a fault plan keeps
 its realization in ``trajectory.npz`` (``fault_*`` arrays), which ``faults_from_run_dir`` reads
 back for ``simulate --faults-from RUN_DIR``.
+
+A distributed run's directory is started before its first step (``start_run_dir``: design,
+scenario, a ``"status": "running"`` summary) and its steps streamed into ``trajectory.stream``
+(``record.stream``) as they complete; ``finish_run_dir`` writes ``trajectory.npz`` and the summary
+from the stream at the end. Until then (or if the clock was killed) every reader here reads the
+stream instead: the steps flushed so far.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ from poscon.shared.model.fault_realization import FaultRealization, cut_record, 
 from poscon.shared.model.gains import Design, read_design, write_design
 from poscon.shared.model.load import load_scenario
 from poscon.shared.model.scenario import Scenario
-from poscon.shared.record.summary import summarize
+from poscon.shared.record.rows import Shapes
+from poscon.shared.record.stream import StreamWriter, stream_path, write_npz
+from poscon.shared.record.summary import summarize, summarize_pieces
 from poscon.shared.record.trajectory import Trajectory, load_fault_record, load_trajectory, save_trajectory
 
 
@@ -37,15 +45,57 @@ def write_run_dir(out_dir: str | Path, sc: Scenario, design: Design, traj: Traje
     save_trajectory(traj, out / "trajectory.npz")
     write_design(design, out / "design.json")
     atomic.write_text(out / "scenario.toml", dumps_scenario(sc, resolve_random=True, steps=traj.steps, seed=seed))
-    if P0 is None and design.P0 is not None:
-        P0 = np.diag(design.P0)
-    summary = summarize(traj, P0, planned_steps)
+    return _write_summary(out, sc, design, summarize(traj, _P0(design, P0), planned_steps), extra_summary)
+
+
+def _P0(design: Design, P0: np.ndarray | None) -> np.ndarray | None:
+    return np.diag(design.P0) if P0 is None and design.P0 is not None else P0
+
+
+def _write_summary(out: Path, sc: Scenario, design: Design, summary: dict[str, Any],
+                   extra: dict[str, Any] | None) -> dict[str, Any]:
     summary["scenario"] = sc.name
     summary["gains"] = {str(f): g.source for f, g in sorted(design.followers.items())}
     summary["mu"] = design.mu
-    if extra_summary:
-        summary.update(extra_summary)
+    if extra:
+        summary.update(extra)
     atomic.write_json(out / "summary.json", summary)
+    return summary
+
+
+RUNNING = "running"
+"""``summary.json`` "status" of a run directory whose clock has not finished it (still going, or killed)."""
+
+
+def start_run_dir(out_dir: str | Path, sc: Scenario, design: Design, T: int, seed: int | None = None,
+                  extra_summary: dict[str, Any] | None = None) -> StreamWriter:
+    """The run directory of a run about to start, self-contained from its first flush on:
+    ``design.json``, ``scenario.toml`` (T steps), a ``summary.json`` saying ``"status": "running"``
+    and an empty ``trajectory.stream`` (``record.stream``), whose writer is returned."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_design(design, out / "design.json")
+    atomic.write_text(out / "scenario.toml", dumps_scenario(sc, resolve_random=True, steps=T, seed=seed))
+    atomic.write_json(out / "summary.json", {"scenario": sc.name, "steps": 0, "planned_steps": T, "complete": False,
+                                             "status": RUNNING, **(extra_summary or {})})
+    return StreamWriter(stream_path(out), Shapes.of(sc), sc.leader.C, tuple(g.name for g in sc.graphs),
+                        sc.controller, T)
+
+
+def finish_run_dir(out_dir: str | Path, sc: Scenario, design: Design, writer: StreamWriter,
+                   extra_summary: dict[str, Any] | None = None, seed: int | None = None) -> dict[str, Any]:
+    """Complete a started run directory from its stream (steps 0 .. K of the frames written):
+    ``trajectory.npz`` and ``summary.json`` written a frame at a time, ``scenario.toml`` with K
+    steps if the run ended early; then the stream is removed. Returns the summary written."""
+    out = Path(out_dir)
+    writer.close()
+    with writer.record() as rec:
+        write_npz(rec, out / "trajectory.npz")
+        if rec.K != writer.T:
+            atomic.write_text(out / "scenario.toml", dumps_scenario(sc, resolve_random=True, steps=rec.K, seed=seed))
+        summary = summarize_pieces(rec.pieces, _P0(design, None), writer.T)
+    summary = _write_summary(out, sc, design, summary, extra_summary)
+    writer.path.unlink(missing_ok=True)
     return summary
 
 

@@ -9,7 +9,7 @@ record does not import the theory); ``format_summary`` shows it in two lines.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -45,49 +45,103 @@ def summarize(traj: Trajectory, P0: np.ndarray | None = None, planned_steps: int
 
     ``planned_steps``: the T the run was asked for. A shorter (partial) record is marked
     ``"complete": false`` and never reports ``converged``: convergence is judged at T only."""
-    scale = max(1.0, float(np.nanmax(np.abs(traj.y0)))) if traj.y0.size else 1.0
-    conv_tol = CONVERGENCE_RTOL * scale
-    fol: dict[str, Any] = {}
-    worst_err = 0.0
-    positive = True
-    for fid, f in sorted(traj.followers.items()):
-        neg = np.nonzero((f.x < -POSITIVITY_TOL).any(axis=1))[0]
-        err = np.abs(f.e).reshape(len(f.e), -1).max(axis=1)  # max_j |e_ij(k)|, q >= 1
-        ok = err <= conv_tol
-        # first step from which the error stays within tolerance
-        bad = np.nonzero(~ok)[0]
-        conv_step = 0 if bad.size == 0 else (int(bad[-1]) + 1 if bad[-1] + 1 < len(err) else None)
-        final_err = float(err[-1])
-        worst_err = max(worst_err, final_err) if math.isfinite(final_err) else math.inf
-        positive &= neg.size == 0
-        fol[str(fid)] = {
-            "min_state": _finite_or_none(float(derived.min_entry(f.x).min())),
-            "first_negative_step": int(neg[0]) if neg.size else None,
-            "final_abs_error": _finite_or_none(final_err),
-            "final_observer_error": _finite_or_none(float(derived.observer_error(traj.x0[-1], f.w[-1]))),
-            "min_observer_entry": _finite_or_none(float(derived.min_entry(f.w).min())),
-            "convergence_step": conv_step,
-            "min_eta_entry": None if f.eta is None else _finite_or_none(float(derived.min_entry(f.eta).min())),
+    return summarize_pieces(lambda: iter((traj,)), P0, planned_steps)
+
+
+def summarize_pieces(pieces: Callable[[], Iterable[Trajectory]], P0: np.ndarray | None = None,
+                     planned_steps: int | None = None) -> dict[str, Any]:
+    """``summarize`` of a record read in consecutive pieces (each a Trajectory of some steps,
+    ``k`` their step numbers, in order): the same numbers, in memory of one piece. ``pieces()``
+    is called twice: the convergence tolerance needs the leader's output scale over all steps."""
+    scale = 1.0
+    for p in pieces():
+        if p.y0.size:
+            v = float(np.nanmax(np.abs(p.y0)))
+            scale = v if v > scale else scale
+    acc = _Accumulator(CONVERGENCE_RTOL * scale, P0)
+    for p in pieces():
+        acc.add(p)
+    return acc.result(planned_steps)
+
+
+class _Accumulator:
+    """The summary's numbers over pieces of a record, in step order."""
+
+    def __init__(self, conv_tol: float, P0: np.ndarray | None) -> None:
+        self.conv_tol, self.P0 = conv_tol, P0
+        self.fol: dict[int, dict[str, Any]] = {}
+        self.steps, self.controller = -1, "state"
+        self.V0: float | None = None
+        self.V_last: float | None = None
+        self.mono = True
+
+    def add(self, p: Trajectory) -> None:
+        if not len(p.k):
+            return
+        first = int(p.k[0])
+        self.steps, self.controller = int(p.k[-1]), p.controller
+        for fid, f in sorted(p.followers.items()):
+            a = self.fol.setdefault(fid, {"min_state": np.inf, "neg": None, "bad": None, "min_w": np.inf,
+                                          "min_eta": None if f.eta is None else np.inf})
+            neg = np.nonzero((f.x < -POSITIVITY_TOL).any(axis=1))[0]
+            if a["neg"] is None and neg.size:
+                a["neg"] = first + int(neg[0])
+            err = np.abs(f.e).reshape(len(f.e), -1).max(axis=1)  # max_j |e_ij(k)|, q >= 1
+            bad = np.nonzero(~(err <= self.conv_tol))[0]
+            if bad.size:
+                a["bad"] = first + int(bad[-1])
+            # np.minimum, not min(): a NaN anywhere stays NaN, as one min over all steps gives
+            a["min_state"] = np.minimum(a["min_state"], derived.min_entry(f.x).min())
+            a["min_w"] = np.minimum(a["min_w"], derived.min_entry(f.w).min())
+            if f.eta is not None:
+                a["min_eta"] = np.minimum(a["min_eta"], derived.min_entry(f.eta).min())
+            a["final_err"] = float(err[-1])
+            a["final_obs"] = float(derived.observer_error(p.x0[-1], f.w[-1]))
+        V = lyapunov_values(p, self.P0)
+        if self.V0 is None:
+            self.V0 = float(V[0])
+        tol = LYAPUNOV_RTOL * max(1.0, self.V0)
+        prev = V if self.V_last is None else np.concatenate([[self.V_last], V])
+        self.mono = self.mono and bool(np.all(np.diff(prev) <= tol))
+        self.V_last = float(V[-1])
+
+    def result(self, planned_steps: int | None) -> dict[str, Any]:
+        steps, conv_tol = self.steps, self.conv_tol
+        fol: dict[str, Any] = {}
+        worst_err = 0.0
+        positive = True
+        for fid, a in sorted(self.fol.items()):
+            final_err = a["final_err"]
+            worst_err = max(worst_err, final_err) if math.isfinite(final_err) else math.inf
+            positive &= a["neg"] is None
+            # first step from which the error stays within tolerance
+            conv_step = 0 if a["bad"] is None else (a["bad"] + 1 if a["bad"] < steps else None)
+            fol[str(fid)] = {
+                "min_state": _finite_or_none(float(a["min_state"])),
+                "first_negative_step": a["neg"],
+                "final_abs_error": _finite_or_none(final_err),
+                "final_observer_error": _finite_or_none(a["final_obs"]),
+                "min_observer_entry": _finite_or_none(float(a["min_w"])),
+                "convergence_step": conv_step,
+                "min_eta_entry": None if a["min_eta"] is None else _finite_or_none(float(a["min_eta"])),
+            }
+        complete = planned_steps is None or steps >= planned_steps
+        return {
+            "steps": steps,
+            "planned_steps": steps if planned_steps is None else planned_steps,
+            "complete": complete,
+            "controller": self.controller,
+            "positivity_ok": bool(positive),
+            "observer_positivity_ok": all(
+                (v["min_observer_entry"] is not None and v["min_observer_entry"] >= -POSITIVITY_TOL)
+                for v in fol.values()),
+            "converged": bool(complete and worst_err <= conv_tol),
+            "lyapunov_monotone": self.mono,
+            "max_final_abs_error": _finite_or_none(worst_err),
+            "followers": fol,
+            "tolerances": {"positivity_abs": POSITIVITY_TOL, "convergence_abs": conv_tol,
+                           "convergence_rtol": CONVERGENCE_RTOL, "lyapunov_rtol": LYAPUNOV_RTOL},
         }
-    V = lyapunov_values(traj, P0)
-    mono = bool(np.all(np.diff(V) <= LYAPUNOV_RTOL * max(1.0, float(V[0])))) if len(V) > 1 else True
-    complete = planned_steps is None or traj.steps >= planned_steps
-    return {
-        "steps": traj.steps,
-        "planned_steps": traj.steps if planned_steps is None else planned_steps,
-        "complete": complete,
-        "controller": traj.controller,
-        "positivity_ok": bool(positive),
-        "observer_positivity_ok": all(
-            (v["min_observer_entry"] is not None and v["min_observer_entry"] >= -POSITIVITY_TOL)
-            for v in fol.values()),
-        "converged": bool(complete and worst_err <= conv_tol),
-        "lyapunov_monotone": mono,
-        "max_final_abs_error": _finite_or_none(worst_err),
-        "followers": fol,
-        "tolerances": {"positivity_abs": POSITIVITY_TOL, "convergence_abs": conv_tol,
-                       "convergence_rtol": CONVERGENCE_RTOL, "lyapunov_rtol": LYAPUNOV_RTOL},
-    }
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -87,10 +88,16 @@ def save_trajectory(traj: Trajectory, path: str | Path) -> None:
         np.savez(fh, **traj.arrays())  # to a file object: savez adds no ".npz" to the name
 
 
-def _open(path: str | Path) -> tuple[Path, "np.lib.npyio.NpzFile"]:
+def _open(path: str | Path) -> tuple[Path, Mapping[str, np.ndarray] | "np.lib.npyio.NpzFile"]:
+    """The arrays of ``trajectory.npz``, or of the streamed record of a run directory whose clock
+    has not written it (a run still going, or killed: ``record.stream``)."""
+    from poscon.shared.record import stream  # stream imports this module
+
     p = Path(path)
     if p.is_dir():
         p = p / "trajectory.npz"
+    if not p.exists() and stream.stream_path(p.parent).exists():
+        return stream.stream_path(p.parent), stream.StreamRecord(stream.stream_path(p.parent))
     try:
         return p, np.load(p, allow_pickle=False)
     except FileNotFoundError:
@@ -99,7 +106,7 @@ def _open(path: str | Path) -> tuple[Path, "np.lib.npyio.NpzFile"]:
         raise ScenarioError(str(p), f"not a readable trajectory.npz: {e}") from None
 
 
-def _faults(z: "np.lib.npyio.NpzFile") -> dict[str, np.ndarray] | None:
+def _faults(z: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] | None:
     """The fault record arrays, or None when the run had no plan (none of the keys)."""
     if not any(k in z for k in RECORD_KEYS):
         return None
@@ -117,23 +124,48 @@ def load_fault_record(path: str | Path) -> tuple[Path, np.ndarray, dict[str, np.
 
 
 def load_trajectory(path: str | Path) -> Trajectory:
-    """From ``trajectory.npz`` or a run directory holding it."""
+    """From ``trajectory.npz`` or a run directory holding it (or, before the run wrote it, its
+    streamed record: the steps flushed so far)."""
     p, z = _open(path)
     with z:
-        for key in ("k", "sigma", "x0", "y0"):
-            if key not in z:
-                raise ScenarioError(str(p), f"missing array {key!r}")
-        ids = sorted(int(key[2:]) for key in z.files if key.startswith("x_") and key[2:].isdigit())
-        followers = {
-            i: FollowerTrace(x=z[f"x_{i}"], w=z[f"w_{i}"], y=z[f"y_{i}"], e=z[f"e_{i}"], u=z[f"u_{i}"],
-                             eta=z[f"eta_{i}"] if f"eta_{i}" in z else None)
-            for i in ids
-        }
-        names = tuple(str(s) for s in z["graph_names"]) if "graph_names" in z else ()
-        controller = str(z["controller"]) if "controller" in z else ("output" if any(
-            f.eta is not None for f in followers.values()) else "state")
-        return Trajectory(k=z["k"], sigma=z["sigma"], x0=z["x0"], y0=z["y0"], followers=followers,
-                          graph_names=names, controller=controller, faults=_faults(z))
+        return trajectory_from_arrays(z, str(p))
+
+
+def trajectory_from_arrays(z: Mapping[str, np.ndarray], source: str) -> Trajectory:
+    """The Trajectory of the ``trajectory.npz`` keys in ``z`` (``ScenarioError`` naming ``source``
+    for a missing key)."""
+    for key in ("k", "sigma", "x0", "y0"):
+        if key not in z:
+            raise ScenarioError(source, f"missing array {key!r}")
+    ids = sorted(int(key[2:]) for key in z.keys() if key.startswith("x_") and key[2:].isdigit())
+    followers = {
+        i: FollowerTrace(x=z[f"x_{i}"], w=z[f"w_{i}"], y=z[f"y_{i}"], e=z[f"e_{i}"], u=z[f"u_{i}"],
+                         eta=z[f"eta_{i}"] if f"eta_{i}" in z else None)
+        for i in ids
+    }
+    names = tuple(str(s) for s in z["graph_names"]) if "graph_names" in z else ()
+    controller = str(z["controller"]) if "controller" in z else ("output" if any(
+        f.eta is not None for f in followers.values()) else "state")
+    return Trajectory(k=z["k"], sigma=z["sigma"], x0=z["x0"], y0=z["y0"], followers=followers,
+                      graph_names=names, controller=controller, faults=_faults(z))
+
+
+def chunk_arrays(shapes: Shapes, C0: np.ndarray, sigma: np.ndarray, x0: np.ndarray,
+                 rows: Mapping[int, np.ndarray], n_in: int) -> dict[str, np.ndarray]:
+    """The ``trajectory.npz`` signals of consecutive steps a .. a+S-1 cut out of recorded rows
+    (``record.rows`` layout): x0 (S, n0), rows[fid] (S, width) give the state signals (S rows),
+    sigma and the first ``n_in`` u rows the step signals (a step k < T has an input, the final
+    step T none). Arrays are copied; ``k``, ``graph_names`` and ``controller`` are not included."""
+    y0 = derived.leader_output(np.asarray(C0, dtype=float), x0)
+    out = {"sigma": np.array(sigma[:n_in], dtype=np.int64), "x0": np.array(x0), "y0": squeeze1(y0)}
+    for fid in sorted(rows):
+        p = shapes.split(fid, rows[fid])
+        out[f"x_{fid}"], out[f"w_{fid}"] = p.x.copy(), p.w.copy()
+        out[f"y_{fid}"], out[f"e_{fid}"] = squeeze1(p.y.copy()), squeeze1(derived.tracking_error(p.y, y0))
+        out[f"u_{fid}"] = squeeze1(p.u[:n_in].copy())
+        if p.eta is not None:
+            out[f"eta_{fid}"] = p.eta.copy()
+    return out
 
 
 def trajectory_from_rows(shapes: Shapes, C0: np.ndarray, sigma: np.ndarray, x0: np.ndarray,
@@ -145,14 +177,9 @@ def trajectory_from_rows(shapes: Shapes, C0: np.ndarray, sigma: np.ndarray, x0: 
     entries of row K are not used (step K has no input in this record). ``faults``: the run's fault
     record (``RECORD_KEYS``; it may extend beyond K: cut to steps < K). Arrays are copied."""
     K = len(x0) - 1
-    y0 = derived.leader_output(np.asarray(C0, dtype=float), x0)
-    fol = {}
-    for fid in sorted(rows):
-        p = shapes.split(fid, rows[fid])
-        fol[fid] = FollowerTrace(x=p.x.copy(), w=p.w.copy(), y=squeeze1(p.y.copy()),
-                                 e=squeeze1(derived.tracking_error(p.y, y0)), u=squeeze1(p.u[:K].copy()),
-                                 eta=None if p.eta is None else p.eta.copy())
-    return Trajectory(k=np.arange(K + 1), sigma=np.array(sigma[:K], dtype=np.int64), x0=np.array(x0),
-                      y0=squeeze1(y0), followers=fol, graph_names=tuple(graph_names),
-                      controller="output" if shapes.output_feedback else "state",
-                      faults=None if faults is None else cut_record(faults, K))
+    z = chunk_arrays(shapes, C0, sigma, x0, rows, K)
+    z.update(k=np.arange(K + 1), graph_names=np.array(graph_names, dtype=str),
+             controller=np.array("output" if shapes.output_feedback else "state"))
+    if faults is not None:
+        z.update(cut_record(faults, K))
+    return trajectory_from_arrays(z, "record rows")

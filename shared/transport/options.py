@@ -20,6 +20,16 @@ MODES = ("peer", "client", "router")
 SCHED_POLICIES = ("batch", "normal")
 DEFAULT_DEADLINE = 2.0
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
+SECURE_PROTOCOL = "tls"
+"""The only link protocol of a ``--secure`` session (mutual TLS: both sides show a certificate)."""
+
+CA_CERT = "ca.crt"
+"""The CA certificate in a ``--secure`` directory (``poscon certs init``); every process trusts it."""
+
+
+def identity_files(secure: Path, name: str) -> tuple[Path, Path]:
+    """(certificate, private key) of process ``name`` in the ``--secure`` directory."""
+    return secure / f"{name}.crt", secure / f"{name}.key"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +60,9 @@ class RuntimeOptions:
     ``zenoh_config`` inserts over the config file and poscon's defaults, before the endpoint
     flags: the knob for Zenoh settings no flag covers (lease, queues, TLS, ...). Checked against
     Zenoh's schema when the options are built."""
+    secure: Path | None = None
+    """``--secure DIR``: mutual TLS with the certificates in DIR (``poscon certs``) and the run's
+    access-control list; every endpoint must then be ``tls/HOST:PORT``."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -66,6 +79,8 @@ class RuntimeOptions:
             raise ScenarioError("--sched", f"must be one of {', '.join(SCHED_POLICIES)}, found {self.sched!r}")
         if self.config is not None and not self.config.is_file():
             raise ScenarioError(f"--config {self.config}", "no such Zenoh config file")
+        if self.secure is not None:
+            _check_secure(self)
         if self.zenoh_set:
             # only Zenoh knows its schema; imported here so that options without it (and --help)
             # never load zenoh
@@ -88,4 +103,21 @@ class RuntimeOptions:
                 "--pin-threads", "on" if self.pin_threads else "off"]
         for path, value in self.zenoh_set:
             out += ["--zenoh-set", f"{path}={value}"]
+        if self.secure is not None:
+            out += ["--secure", str(self.secure)]
         return out
+
+
+def _check_secure(opts: RuntimeOptions) -> None:
+    """DIR holds a CA, and no endpoint flag names a protocol without TLS (a plain link would get
+    a session nobody may talk to, since the access-control list knows only certificates)."""
+    where = f"--secure {opts.secure}"
+    if not opts.secure.is_dir():
+        raise ScenarioError(where, "no such directory (create it with: poscon certs init DIR --scenario S)")
+    if not (opts.secure / CA_CERT).is_file():
+        raise ScenarioError(where, f"holds no CA certificate {CA_CERT} (create one with: poscon certs init)")
+    for flag, endpoints in (("--connect", opts.connect), ("--listen", opts.listen)):
+        for ep in endpoints:
+            if not ep.startswith(f"{SECURE_PROTOCOL}/"):
+                raise ScenarioError(flag, f"{ep!r}: with --secure every endpoint must be "
+                                    f"{SECURE_PROTOCOL}/HOST:PORT (TLS has no Unix-socket variant)")

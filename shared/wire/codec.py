@@ -27,8 +27,8 @@ import numpy as np
 from poscon.shared.errors import ProtocolError
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.record.rows import Shapes
-from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock, ObserverState,
-                                         Ready, RecordBlock, Report, Tag)
+from poscon.shared.wire.messages import (MAX_LOST, MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock,
+                                         ObserverState, Ready, RecordBlock, Rejoin, Report, Tag)
 
 _M = TypeVar("_M")
 
@@ -37,8 +37,9 @@ MAX_PAYLOAD = 1 << 20
 follower with 64 states, a 64-state leader and 8 inputs and outputs is 460 kB)."""
 MAX_STR = 512
 MAX_REASONS = 64
-"""Most entries of a Report's drop counts (there are len(DROP_REASONS) reasons today)."""
-MAX_ITEMS = 4 * MAX_WINDOW
+"""Most entries of a Report's drop counts (there are len(DROP_REASONS) reasons today), and of a
+Ready's digest."""
+MAX_ITEMS = max(4 * MAX_WINDOW, 2 * MAX_LOST)
 MAX_VEC = 4096
 """Largest vector length, entries."""
 
@@ -81,16 +82,19 @@ def encode(msg: object) -> bytes:
     if isinstance(msg, ObserverState):
         body = [VERSION, Tag.OBSERVER_STATE, msg.run_id, msg.sender, msg.step, _vec(msg.w)]
     elif isinstance(msg, RecordBlock):
-        body = [VERSION, Tag.RECORD_BLOCK, msg.run_id, msg.sender, msg.first, _vec(msg.rows)]
+        body = [VERSION, Tag.RECORD_BLOCK, msg.run_id, msg.sender, msg.first, _vec(msg.rows),
+                [v for kj in msg.lost for v in kj], [] if msg.wait is None else [msg.wait[0], *msg.wait[1]]]
     elif isinstance(msg, LeaderBlock):
         body = [VERSION, Tag.LEADER_BLOCK, msg.run_id, msg.first, _vec(msg.x0), _vec(msg.y0)]
     elif isinstance(msg, Grant):
         body = [VERSION, Tag.GRANT, msg.run_id, msg.upto, msg.first, list(msg.sigma), msg.window,
-                *_grant_faults(msg)]
+                *_grant_faults(msg), list(msg.gone)]
     elif isinstance(msg, End):
         body = [VERSION, Tag.END, msg.run_id, msg.ok, msg.step, msg.agent, msg.message]
     elif isinstance(msg, Ready):
-        body = [VERSION, Tag.READY, msg.run_id, msg.sender, msg.pid]
+        body = [VERSION, Tag.READY, msg.run_id, msg.sender, msg.pid, dict(msg.digest), msg.rejoin]
+    elif isinstance(msg, Rejoin):
+        body = [VERSION, Tag.REJOIN, msg.run_id, msg.sender, msg.step, _vec(msg.row)]
     elif isinstance(msg, Report):
         body = [VERSION, Tag.REPORT, msg.run_id, msg.sender, msg.last_step, dict(msg.dropped)]
     else:
@@ -106,6 +110,16 @@ def encode(msg: object) -> bytes:
 
 def _bad(detail: str) -> ProtocolError:
     return ProtocolError("malformed", detail)
+
+
+def _show(v: object) -> str:
+    """A value of an untrusted payload, for an error message: repr of a scalar, else its type
+    (the repr of an array nested 1000 deep raises RecursionError)."""
+    if v is None or type(v) in (bool, int, float):
+        return repr(v)
+    if type(v) is str:
+        return repr(v[:40])
+    return type(v).__name__
 
 
 _SMALL_PAYLOAD = 256
@@ -126,21 +140,21 @@ def _unpack(buf: bytes, tag: int, length: int, run_id: str | None) -> list:
     if type(body) is not list or len(body) < 3:
         raise _bad("not a poscon record")
     if body[0] != VERSION or type(body[0]) is not int:
-        raise ProtocolError("version", f"protocol version {body[0]!r}, expected {VERSION}")
+        raise ProtocolError("version", f"protocol version {_show(body[0])}, expected {VERSION}")
     if body[1] != tag or type(body[1]) is not int:
-        raise _bad(f"record type {body[1]!r}, expected {tag}")
+        raise _bad(f"record type {_show(body[1])}, expected {tag}")
     if len(body) != length:
         raise _bad(f"record of {len(body)} fields, expected {length}")
     if type(body[2]) is not str:
         raise _bad("run id is not a string")
     if run_id is not None and body[2] != run_id:
-        raise ProtocolError("foreign_run", f"run {body[2]!r}, expected {run_id!r}")
+        raise ProtocolError("foreign_run", f"run {_show(body[2])}, expected {run_id!r}")
     return body
 
 
 def _int(v: object, what: str, lo: int, hi: int) -> int:
     if type(v) is not int or not lo <= v <= hi:
-        raise _bad(f"{what} {v!r} is not an int in [{lo}, {hi}]")
+        raise _bad(f"{what} {_show(v)} is not an int in [{lo}, {hi}]")
     return v
 
 
@@ -210,18 +224,34 @@ def decode_observer_state(buf: bytes, shapes: Shapes, run_id: str | None = None,
 
 def decode_record_block(buf: bytes, shapes: Shapes, run_id: str | None = None,
                         sender: int | None = None) -> RecordBlock:
-    """A RecordBlock of 1..MAX_WINDOW rows of exactly ``shapes.row_width(sender)`` entries."""
-    b = _unpack(buf, Tag.RECORD_BLOCK, 6, run_id)
+    """A RecordBlock of 0..MAX_WINDOW rows of exactly ``shapes.row_width(sender)`` entries (0 only
+    with a wait), at most MAX_LOST lost links (k, j) of steps up to its last row, and what its
+    follower waits for, if it says."""
+    b = _unpack(buf, Tag.RECORD_BLOCK, 8, run_id)
     fid = _follower(b[3], sender, shapes)
     first = _int(b[4], "first", 0, MAX_STEPS)
     width = shapes.row_width(fid)
     if type(b[5]) is not bytes:
         raise _bad("rows are not binary")
     S, rem = divmod(len(b[5]), 8 * width)
-    if rem or not 1 <= S <= MAX_WINDOW:
-        raise _bad(f"rows hold {len(b[5])} bytes: not 1..{MAX_WINDOW} rows of {width} float64")
+    if rem or not 0 <= S <= MAX_WINDOW:
+        raise _bad(f"rows hold {len(b[5])} bytes: not 0..{MAX_WINDOW} rows of {width} float64")
     rows = _floats(b[5], "rows", S * width).reshape(S, width)
-    return RecordBlock(run_id=b[2], sender=fid, first=first, rows=rows)
+    flat = b[6]
+    if type(flat) is not list or len(flat) % 2 or len(flat) > 2 * MAX_LOST:
+        raise _bad(f"lost is not a flat list of at most {MAX_LOST} (step, sender) pairs")
+    last = first + S - 1
+    lost = tuple((_int(flat[n], "lost step", 0, last), _int(flat[n + 1], "lost sender", 0, 2**31 - 1))
+                 for n in range(0, len(flat), 2))
+    w = b[7]
+    if type(w) is not list or len(w) > MAX_LOST + 1:
+        raise _bad("wait is not a list [step, senders...]")
+    wait = None
+    if w:
+        wait = (_int(w[0], "wait step", 0, MAX_STEPS), tuple(_int(j, "wait sender", 0, 2**31 - 1) for j in w[1:]))
+    if S == 0 and wait is None:
+        raise _bad("a record block without rows says what its follower waits for")
+    return RecordBlock(run_id=b[2], sender=fid, first=first, rows=rows, lost=lost, wait=wait)
 
 
 def decode_leader_block(buf: bytes, shapes: Shapes, run_id: str | None = None) -> LeaderBlock:
@@ -279,7 +309,7 @@ def decode_grant(buf: bytes, run_id: str | None = None, n_graphs: int | None = N
                  links: tuple[int, ...] | None = None) -> Grant:
     """A Grant; ``links`` (each graph's number of links, ``fault_realization.graph_link_rows``)
     bounds its link masks and, when given, the number of graphs."""
-    b = _unpack(buf, Tag.GRANT, 9, run_id)
+    b = _unpack(buf, Tag.GRANT, 10, run_id)
     upto = _int(b[3], "upto", 0, MAX_STEPS)
     first = _int(b[4], "first", 0, MAX_STEPS)
     if type(b[5]) is not list or len(b[5]) > MAX_WINDOW + 1:
@@ -292,7 +322,11 @@ def decode_grant(buf: bytes, run_id: str | None = None, n_graphs: int | None = N
     if first + len(sigma) - 1 > upto:
         raise _bad(f"sigma runs to step {first + len(sigma) - 1}, beyond upto {upto}")
     drops, delays = _grant_masks(b, first, sigma, links)
-    return Grant(run_id=b[2], upto=upto, first=first, sigma=sigma, window=window, drops=drops, delays=delays)
+    if type(b[9]) is not list:
+        raise _bad("gone is not a list")
+    gone = tuple(_int(i, "gone follower", 1, 2**31 - 1) for i in b[9])
+    return Grant(run_id=b[2], upto=upto, first=first, sigma=sigma, window=window, drops=drops, delays=delays,
+                 gone=gone)
 
 
 def decode_end(buf: bytes, run_id: str | None = None) -> End:
@@ -308,9 +342,26 @@ def decode_end(buf: bytes, run_id: str | None = None) -> End:
 
 
 def decode_ready(buf: bytes, run_id: str | None = None, sender: int | None = None) -> Ready:
-    b = _unpack(buf, Tag.READY, 5, run_id)
+    b = _unpack(buf, Tag.READY, 7, run_id)
     fid = _sender(b[3], sender, 0)
-    return Ready(run_id=b[2], sender=fid, pid=_int(b[4], "pid", 0, 2**31 - 1))
+    if type(b[5]) is not dict or len(b[5]) > MAX_REASONS:
+        raise _bad(f"digest is not a map of at most {MAX_REASONS} items")
+    for k, v in b[5].items():
+        if type(k) is not str or len(k) > 32 or type(v) is not str or len(v) > 128:
+            raise _bad("digest has a bad item")
+    if type(b[6]) is not bool:
+        raise _bad("rejoin is not a boolean")
+    return Ready(run_id=b[2], sender=fid, pid=_int(b[4], "pid", 0, 2**31 - 1),
+                 digest=tuple(sorted(b[5].items())), rejoin=b[6])
+
+
+def decode_rejoin(buf: bytes, shapes: Shapes, run_id: str | None = None, sender: int | None = None) -> Rejoin:
+    """A Rejoin for follower ``sender`` (the id in its key): the resume step and one record row."""
+    b = _unpack(buf, Tag.REJOIN, 6, run_id)
+    fid = _follower(b[3], sender, shapes)
+    step = _int(b[4], "step", 1, MAX_STEPS)
+    row = _floats(b[5], "row", shapes.row_width(fid))
+    return Rejoin(run_id=b[2], sender=fid, step=step, row=row)
 
 
 def decode_report(buf: bytes, run_id: str | None = None, sender: int | None = None) -> Report:

@@ -1,19 +1,20 @@
 """Every Zenoh key expression poscon uses, built by typed functions. Nothing else writes keys.
 
-Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v2`` = protocol
+Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v3`` = protocol
 version, ``messages.VERSION``)::
 
-    poscon/v2/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
+    poscon/v3/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
                                  step k with sigma(k) = P (w_I(k) only)
-    poscon/v2/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
-    poscon/v2/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
-    poscon/v2/R/ctl/grant        clock -> all: Grant (steps allowed, sigma and planned link
+    poscon/v3/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
+    poscon/v3/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
+    poscon/v3/R/ctl/grant        clock -> all: Grant (steps allowed, sigma and planned link
                                  faults of each step)
-    poscon/v2/R/ctl/end          clock -> all: End (run done or aborted)
-    poscon/v2/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
-    poscon/v2/R/report/I         agent -> clock: Report (drop counts, at the end)
-    poscon/v2/R/alive/clock      liveliness token of the clock
-    poscon/v2/R/alive/agent/I    liveliness token of agent I (one per agent per run)
+    poscon/v3/R/ctl/end          clock -> all: End (run done or aborted)
+    poscon/v3/R/ctl/rejoin/I     clock -> follower I: Rejoin (resume step and held state)
+    poscon/v3/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
+    poscon/v3/R/report/I         agent -> clock: Report (drop counts, at the end)
+    poscon/v3/R/alive/clock      liveliness token of the clock
+    poscon/v3/R/alive/agent/I    liveliness token of agent I (one per agent per run)
 
 The run id is in every key, so two runs on one network never deliver to each other. Wildcards
 (``*``, ``**``) appear only in the ``*_sub`` functions, i.e. only in subscriptions. Room for later
@@ -77,6 +78,11 @@ def end(run_id: str) -> str:
     return f"{_run(run_id)}/ctl/end"
 
 
+def rejoin(run_id: str, agent: int) -> str:
+    """Where the clock answers follower ``agent``'s rejoin."""
+    return f"{_run(run_id)}/ctl/rejoin/{_agent(agent)}"
+
+
 def ready(run_id: str, agent: int) -> str:
     return f"{_run(run_id)}/ready/{_agent(agent)}"
 
@@ -99,6 +105,26 @@ def alive_agent(run_id: str, agent: int) -> str:
 def alive_sub(run_id: str) -> str:
     """Every liveliness token of the run (clock and agents)."""
     return f"{_run(run_id)}/alive/**"
+
+
+def observer_graphs_sub(run_id: str, agent: int) -> str:
+    """Every graph's observer key of ``agent``: ``.../obs/I/*``."""
+    return f"{_run(run_id)}/obs/{_agent(agent)}/*"
+
+
+def record_sub(run_id: str) -> str:
+    """Every follower's record key."""
+    return f"{_run(run_id)}/record/*"
+
+
+def ctl_sub(run_id: str) -> str:
+    """Every control key (grant, end, rejoin/I): ``.../ctl/**``."""
+    return f"{_run(run_id)}/ctl/**"
+
+
+def run_sub(run_id: str) -> str:
+    """Every key of the run: ``poscon/vN/R/**``."""
+    return f"{_run(run_id)}/**"
 
 
 def ready_sub(run_id: str) -> str:
@@ -124,7 +150,7 @@ def parse_alive(run_id: str, key: str) -> int | None:
 
 
 def parse_agent_key(run_id: str, kind: str, key: str) -> int:
-    """The agent id of ``poscon/v2/R/<kind>/I``."""
+    """The agent id of ``poscon/v3/R/<kind>/I``."""
     base = f"{_run(run_id)}/"
     if not key.startswith(base):
         raise ProtocolError("foreign_run", f"key {key!r} is not of run {run_id}")
@@ -132,9 +158,10 @@ def parse_agent_key(run_id: str, kind: str, key: str) -> int:
 
 
 def _parse_tail(rest: str, prefix: str, key: str) -> int:
+    # a key that arrived on a wildcard subscription: a stranger's, counted as malformed
     if not rest.startswith(prefix):
-        raise ProtocolError("bad_key", f"unexpected key {key!r}")
+        raise ProtocolError("malformed", f"unexpected key {key[:120]!r}")
     tail = rest[len(prefix):]
     if not tail.isdigit() or len(tail) > 10 or (len(tail) > 1 and tail[0] == "0"):
-        raise ProtocolError("bad_key", f"unexpected key {key!r}")
+        raise ProtocolError("malformed", f"unexpected key {key[:120]!r}")
     return int(tail)

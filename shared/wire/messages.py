@@ -11,7 +11,8 @@ float64 arrays of exact, scenario-determined lengths (the codec checks them agai
     clock  -> agents Grant                          ctl/grant    every W/2 completed steps (with
                                                                  the planned faults of its steps)
     clock  -> agents End                            ctl/end      once
-    agent  -> clock  Ready                          ready/I      once, at start-up
+    agent  -> clock  Ready                          ready/I      once, at start-up (and at a rejoin)
+    clock  -> fol. I Rejoin                         ctl/rejoin/I once per rejoin: resume step, held state
     agent  -> clock  Report                         report/I     once, after End
 
 Room for later issues: a new record type takes a new ``TAG``; a changed layout bumps ``VERSION``.
@@ -26,9 +27,12 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # vectors are numpy arrays; the records need no numpy to be defined (--help stays light)
     import numpy as np
 
-VERSION = 2
-"""Protocol version: the first element of every payload (and the ``v2`` of every key, ``keys.ROOT``).
-2: the Grant carries the planned link faults of its steps (``drops``, ``delays``)."""
+VERSION = 3
+"""Protocol version: the first element of every payload (and the ``v3`` of every key, ``keys.ROOT``).
+2: the Grant carries the planned link faults of its steps (``drops``, ``delays``).
+3: RecordBlock carries the links its follower gave up on (``lost``, ``--link-timeout``); Ready
+carries the experiment's digest and whether the agent rejoins; the clock answers a rejoin with
+``Rejoin``."""
 
 MAX_WINDOW = 256
 """Upper bound on any grant window and leader block length (steps)."""
@@ -70,6 +74,7 @@ class Tag:
     READY = 5
     REPORT = 6
     RECORD_BLOCK = 7
+    REJOIN = 8
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -99,11 +104,23 @@ class RecordBlock:
     sender: int
     first: int
     rows: np.ndarray
-    """(S, width), 1 <= S <= MAX_WINDOW."""
+    """(S, width), 0 <= S <= MAX_WINDOW (0: a block that only says what the follower waits for)."""
+    lost: tuple[tuple[int, int], ...] = ()
+    """(k, j): at step k the follower gave up waiting for w_j(k) (x0(k) for j = 0) after
+    ``--link-timeout`` and went on without it (a_ij(k) = 0). Every loss of a step k < first + S
+    is in this block or an earlier one: a follower decides step k's losses before it files row
+    k + 1, and sends them with the next rows (at most MAX_LOST per block)."""
+    wait: tuple[int, tuple[int, ...]] | None = None
+    """(k, js): the follower has been stuck at step k, waiting for the states of js (0: the
+    leader's x0). Sent when it stays stuck (then S may be 0), for the clock's diagnosis."""
 
     @property
     def steps(self) -> range:
         return range(self.first, self.first + self.rows.shape[0])
+
+
+MAX_LOST = 512
+"""Most lost links one RecordBlock carries (a follower flushes when it has gathered this many)."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -149,6 +166,10 @@ class Grant:
     """Empty (no delay), or one (mask, d) per entry of ``sigma``: at step k, i uses w_j(k - d[n])
     (x0(k - d[n]) for j = 0) on link b, the n-th set bit of the mask; 1 <= d <= min(k, MAX_DELAY).
     No link is both dropped and delayed."""
+    gone: tuple[int, ...] = ()
+    """Followers the clock has declared lost (``--on-agent-loss continue``) and not seen rejoin: their
+    links count as dropped from their loss on; one that hears itself named knows the run went on
+    without it."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,6 +192,22 @@ class Ready:
     run_id: str
     sender: int
     pid: int
+    digest: tuple[tuple[str, str], ...] = ()
+    """(item, hex digest) of what the agent computes with (``model.digest.experiment_digest``):
+    the clock refuses an agent whose items differ from its own, naming them."""
+    rejoin: bool = False
+    """A follower restarted after a crash (``poscon follower --rejoin``): it waits for ``Rejoin``."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Rejoin:
+    """The clock to follower ``sender`` after its rejoin Ready: resume at ``step`` from ``row``,
+    the record row of its held state (``record.rows`` layout; w, x and eta are used)."""
+
+    run_id: str
+    sender: int
+    step: int
+    row: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,7 +230,11 @@ DROP_REASONS = (
     "duplicate",      # a second message for a (sender, step) already held
     "not_neighbour",  # the sender is not a neighbour in the graph of that step (or sent for another graph)
     "link_dropped",   # a state of a step at which the fault plan drops that link (never used for that step)
-    "malformed",      # not a valid record (type, schema, length, size)
+    "late",           # a state that came after its receiver gave up on it (--link-timeout)
+    "digest",         # a Ready whose experiment digest differs from the clock's (the agent is refused)
+    "revoked",        # a link the clock dropped (its follower lost) after this follower had used it
+    "forged",         # a second, different state of one sender and step: someone else used its key
+    "malformed",      # not a valid record (type, schema, length, size), or on a key no agent has
     "non_finite",     # NaN or infinity in a vector
     "version",        # another protocol version
 )

@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Benchmark at scale (a script, not a test): N = 100 follower processes in router mode on one machine.
+
+    python tests/benchmarks/bench_scale.py                    # N = 100, T = 2000, 1 run
+    python tests/benchmarks/bench_scale.py --ns 50,100 --reps 3 --helics
+
+Each run is ``poscon run SCENARIO --mode router --rerun off`` as a user would start it. Figures,
+against issue 13's targets:
+
+- step 0: seconds from spawning ``poscon run`` to the clock's first grant (target < 20 s);
+- steps/s: T / (first grant to last complete step), from ``summary.json`` (target >= 100);
+- follower PSS: the largest proportional set size of any follower (``/proc/PID/smaps_rollup``),
+  sampled once, at the end of the run (once ``T - margin`` steps are done: walking the page tables
+  slows the run it measures, so once only; target <= 30 MB);
+- load: the 1-minute load average before each run (figures under load are not the machine's).
+
+``--helics`` also runs ``../shared/bench/helics/run.sh --ns N --cores tcp`` (its venv is made on
+first use) for the same N, in the same session, with ``--helics-steps`` steps (fewer than poscon's:
+HELICS does ~11 steps/s at N = 100 here). Scenarios: ``generate_scenario(N, seed=1,
+extra_edges=0)`` as in bench_runtime.py (per graph a random spanning tree, like HELICS' ring).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from tests.benchmarks.bench_runtime import HELICS, follower_pids, pss, scenario_for  # noqa: E402
+
+STEP0_TARGET_S = 20.0
+RATE_TARGET = 100.0
+PSS_TARGET_MB = 30.0
+
+
+def _progress(stream, state: dict) -> None:
+    """Follow ``step K/T`` lines on the launcher's stderr (non-tty: one every 2 s)."""
+    for line in stream:
+        if line.startswith("step "):
+            state["k"] = int(line.split()[1].split("/")[0])
+        else:
+            state.setdefault("err", []).append(line.rstrip())
+
+
+def one_run(scenario: str, steps: int, tmp: Path) -> dict:
+    run_id = "S" + uuid.uuid4().hex[:10]
+    out = tmp / run_id
+    argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
+            "--run-id", run_id, "--rerun", "off", "--mode", "router"]
+    load = os.getloadavg()[0]
+    t0 = time.time()
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    state: dict = {"k": -1}
+    reader = threading.Thread(target=_progress, args=(p.stderr, state), daemon=True)
+    reader.start()
+    pss_max = None
+    # the progress lines come every 2 s: sample once the last such interval has begun
+    margin = max(1, steps // 10)
+    while p.poll() is None:
+        if pss_max is None and state["k"] >= steps - margin:
+            pids = follower_pids(run_id)
+            values = [v for v in map(pss, pids) if v is not None]
+            pss_max = max(values) if values else None
+        try:
+            p.wait(timeout=0.2)
+        except subprocess.TimeoutExpired:
+            pass
+    stdout = p.stdout.read()
+    reader.join(timeout=5)
+    try:
+        s = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {"ok": False, "error": "\n".join(state.get("err", []))[-300:] or stdout[-300:]}
+    rt = s["runtime"]
+    return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
+            "step0_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
+            "roll_call_s": rt.get("roll_call_s"), "pss_mb": pss_max, "load": load,
+            "error": (s.get("error") or {}).get("message")}
+
+
+def helics(n: int, steps: int) -> str:
+    if not HELICS.is_file():
+        return f"HELICS benchmark not found at {HELICS}"
+    cmd = ["bash", str(HELICS), "--ns", str(n), "--cores", "tcp", "--reps", "1", "--steps", str(steps)]
+    load = os.getloadavg()[0]
+    cp = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    lines = [ln for ln in cp.stdout.splitlines() if ln.startswith("helics ")]
+    return "\n".join(lines) + f"  (load before: {load:.1f})" if lines else (cp.stdout[-500:] + cp.stderr[-500:])
+
+
+def report(n: int, steps: int, runs: list[dict]) -> None:
+    ok = [r for r in runs if r["ok"]]
+    if not ok:
+        print(f"N={n}: failed: {runs[-1].get('error')}", flush=True)
+        return
+    med = statistics.median
+    rate = [r["steps_per_s"] for r in ok]
+    step0 = [r["step0_s"] for r in ok]
+    pss_v = [r["pss_mb"] for r in ok if r["pss_mb"] is not None]
+    print(f"N={n:<3} router T={steps}  step 0 median {med(step0):.1f} s [{', '.join(f'{v:.1f}' for v in step0)}] "
+          f"(target < {STEP0_TARGET_S:g})  steps/s median {med(rate):.0f} [{', '.join(f'{v:.0f}' for v in rate)}] "
+          f"(target >= {RATE_TARGET:g})  follower PSS max "
+          + (f"{max(pss_v):.1f} MB" if pss_v else "not sampled") + f" (target <= {PSS_TARGET_MB:g})"
+          f"  load {', '.join(format(r['load'], '.1f') for r in ok)}  ok {len(ok)}/{len(runs)}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ns", default="100", help="follower counts (default 100)")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--helics", action="store_true", help="also run HELICS (tcp core) at the same N")
+    ap.add_argument("--helics-steps", type=int, default=300)
+    ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
+    a = ap.parse_args(argv)
+    print(f"# poscon scale benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}", flush=True)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="poscon-bench-scale-") as td:
+        tmp = Path(td)
+        for n in (int(x) for x in a.ns.split(",")):
+            scen = scenario_for(n, tmp)
+            runs = [one_run(scen, a.steps, tmp) for _ in range(a.reps)]
+            results += [dict(r, N=n, steps=a.steps) for r in runs]
+            report(n, a.steps, runs)
+            if a.helics:
+                print(helics(n, a.helics_steps), flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
