@@ -59,6 +59,8 @@ class AgentBase:
         self.present: set[int] = set()
         self.clock_present = False
         self.clock_seen = False
+        self.clock_gone_at = 0.0
+        """When the clock's token was last deleted."""
         self.ready_sent = False
         self.upto = -1
         self.grant_first = 0
@@ -107,7 +109,8 @@ class AgentBase:
                 self.clock_present = alive
                 self.clock_seen |= alive
                 if not alive:
-                    self.wake.set()  # the clock is gone: the main loop ends the process
+                    self.clock_gone_at = self.time.monotonic()
+                    self.wake.set()  # the clock may be gone: the main loop decides
             elif alive:
                 self.present.add(who)
             else:
@@ -184,9 +187,14 @@ class AgentBase:
                 print(f"poscon {self.role}: run aborted by the clock: {self.end.message}", file=sys.stderr)
                 return EXIT_FAILED
             now = self.time.monotonic()
-            if self.clock_seen and not self.clock_present:
-                raise RunError(f"{self.name}: the clock left the run (liveliness token deleted) "
-                               f"at step {self.last_step}", agent="clock", step=self.last_step)
+            # A token's DELETE means dead *or unreachable*, and a peer can lose the clock's token
+            # through a cut elsewhere while the clock still reaches it: gone once, in addition,
+            # nothing has come from it for a deadline (its heartbeat comes every half deadline)
+            if self.clock_seen and not self.clock_present and now - self.clock_gone_at >= self.deadline \
+                    and now - self.last_heard >= self.deadline:
+                raise RunError(f"{self.name}: the clock left the run (liveliness token deleted, and no word "
+                               f"from it for {self.deadline:g} s) at step {self.last_step}", agent="clock",
+                               step=self.last_step)
             if not self.clock_seen and now - self.last_heard > AGENT_STARTUP_TIMEOUT:
                 missing = sorted(self.peers - self.present)
                 raise RunError(f"{self.name}: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its "

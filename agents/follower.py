@@ -230,17 +230,14 @@ class FollowerAgent(AgentBase):
         return (j, s) in sl.reads if sl.reads is not None else j in sl.nb
 
     def _accept(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
+        """File w_j(s), sent for graph p, while a step may use it; else count why not. A state of
+        a passed step on a link the plan dropped there is "link_dropped" (kept under delays: a
+        later step may read it), on a link given up on is "late"; one heard only for delays that
+        no step needs is let go uncounted. States of steps still to come are filed as they are,
+        and sorted out when their step is taken (``_sort_out``). Holds the lock."""
         if self.lost_at and s < self.k and j in self.lost_at.get(s, ()):
             self.drops.add("late")  # we went on without it (--link-timeout)
             return False
-        return self._file_state(j, p, s, w)
-
-    def _file_state(self, j: int, p: int, s: int, w: np.ndarray) -> bool:
-        """File w_j(s), sent for graph p, while a step may use it; else count why not. A state of
-        a passed step on a link the plan dropped there is "link_dropped" (kept under delays: a
-        later step may read it); one heard only for delays that no step needs is let go uncounted.
-        States of steps still to come are filed as they are, and sorted out when their step is
-        taken (``_sort_out``). Holds the lock."""
         if s >= self.T or s > self.k + self.window:
             self.drops.add("wrong_step")
             return False

@@ -209,14 +209,14 @@ CRASH_RESTART = '[[fault]]\nkind = "crash"\nagent = 2\nstep = 60\nrestart_after 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("window", ["1", "16"])
-def test_a_crash_with_restart_equals_the_simulators_model(tmp_path, window):
+@pytest.mark.parametrize("window, mode", [("1", "peer"), ("16", "router"), ("64", "peer")])
+def test_a_crash_with_restart_equals_the_simulators_model(tmp_path, window, mode):
     """Follower 2 is killed (SIGKILL) at step 60 and started again with --rejoin: the run
     completes, follower 2 is absent for steps 60..99 (its record holds its state, u = NaN), and
     every array equals ``poscon simulate --faults PLAN``."""
     sc = load_scenario(SC)
     plan = write_plan(tmp_path, CRASH_RESTART)
-    cp, out, _ = launch(tmp_path, SC, "--steps", "200", "--faults", str(plan), "--window", window)
+    cp, out, _ = launch(tmp_path, SC, "--steps", "200", "--faults", str(plan), "--window", window, "--mode", mode)
     assert cp.returncode == 0, cp.stderr
     from poscon.shared.model.faults import load_faults
     traj = load_trajectory(out)

@@ -1,5 +1,5 @@
-"""Figures of long runs: the min/max envelope keeps every extreme, negative entries stay marked, and
-the helper process draws exactly what the in-process code draws."""
+"""Figures of long runs: the min/max envelope keeps every extreme, its band shows a single-step spike
+in the pixels, negative entries stay marked, and the written PNGs are the figures' pixels."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ import sys
 import numpy as np
 import pytest
 
-from poscon.coordinator.viz.figures import (NAMES, WIDTH_PX, envelope, make_figures, negative_marks)
+from PIL import Image
+
+from poscon.coordinator.viz.figures import (DPI, NAMES, WIDTH_PX, band, envelope, make_figures, negative_marks,
+                                            png_bytes, save_figure, write_figures)
 from poscon.shared.model.load import load_scenario
 from poscon.shared.record.derived import POSITIVITY_TOL
 from poscon.shared.record.trajectory import FollowerTrace, Trajectory
@@ -138,3 +141,97 @@ def test_matplotlib_is_loaded_only_when_a_figure_is_made():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout) == []
+
+
+def test_the_band_runs_through_every_columns_extremes_and_breaks_at_nan():
+    n = 20 * WIDTH_PX
+    v = positive_series(n)
+    v[SPIKE % n] = -0.25
+    v[5 * 20 + 3] = np.nan  # column 5 holds a NaN
+    kk, vv = envelope(np.arange(n), v)
+    b = band(kk, vv)
+    pairs_k, pairs_v = kk.reshape(-1, 2), vv.reshape(-1, 2)
+    finite = np.isfinite(pairs_v).all(axis=1)
+    safe = np.where(finite[:, None], pairs_v, 0.0)
+    hi, lo = safe.argmax(axis=1), safe.argmin(axis=1)
+    cols = np.arange(len(pairs_v))
+    assert not finite[5] and finite.sum() == len(pairs_v) - 1
+    verts = {tuple(p) for p in b.verts.tolist()}
+    for c in cols[finite]:  # every finite column's max and min, at their own steps, are vertices
+        assert (pairs_k[c, hi[c]], pairs_v[c, hi[c]]) in verts and (pairs_k[c, lo[c]], pairs_v[c, lo[c]]) in verts
+    assert (SPIKE % n, -0.25) in verts
+    assert list(b.codes).count(1) == 2 and list(b.codes).count(79) == 2  # two polygons: broken at column 5
+    # the stroked edges: the maxima, a break, the minima, each in time order
+    gap = int(np.flatnonzero(np.isnan(b.edge_k))[0])
+    assert gap == len(pairs_v) and np.all(np.diff(b.edge_k[:gap]) > 0) and np.all(np.diff(b.edge_k[gap + 1:]) > 0)
+
+
+def pixel(fig, ax, x: float, y: float) -> tuple[int, int]:
+    """(row, column) in the figure's image of the data point (x, y)."""
+    px, py = ax.transData.transform((x, y))
+    return int(round(fig.bbox.height - py)), int(round(px))
+
+
+def test_a_single_negative_step_among_1e5_shows_in_the_pixels(tmp_path):
+    """The band of x_2,2 reaches down to its one negative sample: below zero (where no other
+    component goes) the spike's column is the line's colour, the columns beside it are not."""
+    figs = make_figures(long_trajectory(), title="spike", names=("plant_state",))
+    fig = figs["plant_state"]
+    ax = fig.axes[0]
+    save_figure(fig, tmp_path / "p.png")
+    img = np.asarray(Image.open(tmp_path / "p.png").convert("RGB")).astype(int)
+    orange = np.array([0xFF, 0x7F, 0x0E])  # C1: x_2,2
+    r, c = pixel(fig, ax, SPIKE, -0.1)  # between 0 and the spike (-0.25), clear of its red cross
+    near = img[r - 1:r + 2, c - 1:c + 2].reshape(-1, 3)
+    assert (np.abs(near - orange).sum(axis=1) < 60).any(), "the spike's column does not show it"
+    for dc in (-12, 12):  # the columns beside it: the shading below zero, not the line
+        assert np.abs(img[r, c + dc] - orange).sum() > 200
+
+
+def test_written_figures_are_the_figures_pixels(tmp_path):
+    """write_figures draws every figure into one reused canvas: each PNG holds exactly the pixels
+    of the same figure made alone, in any order of the figures."""
+    traj = long_trajectory(7 * WIDTH_PX)
+    fresh = make_figures(traj, title="t")
+    order = NAMES[::-1]  # from linear axes to the log one: the canvas changes scale both ways
+    paths = write_figures(traj, tmp_path / "a", title="t") + write_figures(traj, tmp_path / "b", title="t", names=order)
+    assert [p.name for p in paths] == [f"{n}.png" for n in NAMES + order]
+    for name, path in zip(NAMES + order, paths):
+        fig = fresh[name]
+        fig.canvas.draw()
+        want = np.asarray(fig.canvas.buffer_rgba())
+        got = Image.open(path)
+        assert got.mode == "RGBA" and got.info["dpi"] == pytest.approx((DPI, DPI), abs=0.01)
+        np.testing.assert_array_equal(np.asarray(got), want, err_msg=name)
+
+
+def test_png_bytes_is_a_png_of_the_image(tmp_path):
+    rng = np.random.default_rng(0)
+    rgba = rng.integers(0, 256, size=(7, 5, 4), dtype=np.uint8)
+    (tmp_path / "x.png").write_bytes(png_bytes(rgba, 72.0, "poscon test"))
+    im = Image.open(tmp_path / "x.png")
+    assert im.size == (5, 7) and im.info["Software"] == "poscon test"
+    np.testing.assert_array_equal(np.asarray(im), rgba)
+
+
+def test_the_file_writers_import_keeps_matplotlib_working(tmp_path):
+    """``import_for_files`` (the commands' import) leaves every Artist's set() working, restores
+    matplotlib's class hook, and draws the same pixels as a plain import."""
+    code = ("import json, sys, numpy as np\n"
+            "from poscon.coordinator.viz.figures import import_for_files, make_figures\n"
+            "import_for_files()\n"
+            "import matplotlib.artist as artist, matplotlib.lines as lines\n"
+            "hook = artist.Artist.__dict__['_update_set_signature_and_docstring']\n"
+            "ln = lines.Line2D([0, 1], [0, 1]); ln.set(color='r', lw=2.5)\n"
+            "from tests.test_figures import long_trajectory\n"
+            "fig = make_figures(long_trajectory(3000), title='t', names=('plant_state',))['plant_state']\n"
+            "fig.canvas.draw()\n"
+            "np.save(sys.argv[1], np.asarray(fig.canvas.buffer_rgba()))\n"
+            "print(json.dumps([ln.get_linewidth(), ln.get_color(), isinstance(hook, classmethod)]))\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.npy")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == [2.5, "r", True]
+    fig = make_figures(long_trajectory(3000), title="t", names=("plant_state",))["plant_state"]
+    fig.canvas.draw()
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy"), np.asarray(fig.canvas.buffer_rgba()))

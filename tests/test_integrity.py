@@ -44,11 +44,11 @@ def test_a_follower_started_with_another_design_is_refused_naming_it(tmp_path):
     run = OtherDesign(tmp_path, sc, "paper", 200)
     try:
         run.start()
-        rcs = run.wait()
+        rc = run.clock.wait(timeout=60)  # an agent that never reached the clock is left to cleanup
         err = run.clock.stderr.read().decode()
     finally:
         run.cleanup()
-    assert rcs["clock"] == 1, err
+    assert rc == 1, err
     assert "follower 2 refused at the roll call: its gains or mu (design.json) differs from the clock's" in err, err
     assert "Traceback" not in err
     s = json.loads((run.out / "summary.json").read_text())

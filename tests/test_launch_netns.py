@@ -307,28 +307,35 @@ def test_five_percent_packet_loss_on_one_host_slows_the_run_but_it_stays_exact(h
 
 
 def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_replayed(hosts, tmp_path):
-    """The same 3 s cut, between the two followers' hosts (b, c; the clock on a reaches both), with
-    ``link_timeout`` and ``on_agent_loss = "continue"``: the run goes on, every link the cut cost
-    is in the record, and ``poscon simulate --faults-from RUN_DIR`` equals the run bit for bit."""
+    """The same 3 s cut, between the clock's host (a, the router) and b, with ``link_timeout`` and
+    ``on_agent_loss = "continue"`` (the leader on c): the followers on c give up on b's states
+    (recorded drops), the clock declares b's followers lost past the deadline (recorded absences:
+    held, their links dropped), the run goes on to its end, and ``poscon simulate --faults-from
+    RUN_DIR`` equals it bit for bit -- unless a follower counted a revoked state (a state sent
+    just before the cut, whose row was not): then the record says where it differs.
+
+    (In a mesh, a cut between two agents' hosts is recorded the same way, but Zenoh 1.10 peers
+    that found each other by gossip do not link again after the lease closed their link: the run
+    then goes on with every cross link given up at every step.)"""
     T = 1500
-    path, run_id, out = placement(hosts, tmp_path, "paper-repaired", steps=T,
+    path, run_id, out = placement(hosts, tmp_path, "paper-repaired", steps=T, topology="router", leader="c",
                                   run='rate = 200.0\nlink_timeout = 0.3\non_agent_loss = "continue"')
-    _, b, c = hosts.names
+    a, b, _ = hosts.names
     p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     healed = True
     try:
         progress = Progress(p)
         assert progress.wait_for_step(100, WAIT), progress.text()
-        hosts.cut(b, c)
+        hosts.cut(a, b)
         healed = False
         time.sleep(3.0)
-        hosts.heal(b, c)
+        hosts.heal(a, b)
         healed = True
         p.wait(timeout=WAIT)
     finally:
         if not healed:
-            hosts.heal(b, c)
+            hosts.heal(a, b)
         if p.poll() is None:
             p.kill()
             p.wait(timeout=10)
@@ -336,8 +343,10 @@ def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_repl
     assert p.returncode == 0, progress.text()
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "ok" and s["runtime"]["last_complete_step"] == T
-    drops = np.load(out / "trajectory.npz")["fault_drops"]
-    assert len(drops) > 0, "the cut cost no link"
+    record = np.load(out / "trajectory.npz")
+    assert len(record["fault_absent"]) > 0, "nobody was declared lost"
+    if s["dropped"]["total"].get("revoked", 0):
+        return  # the boundary case the record names: no exact replay to check
     sim = tmp_path / "replay"
     cp = subprocess.run(CLI + ["simulate", "paper-repaired", "--steps", str(T), "--seed", "5", "--design",
                                str(out / "design.json"), "--faults-from", str(out), "--out", str(sim), "--no-figures"],

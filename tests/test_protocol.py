@@ -216,7 +216,9 @@ def test_an_agent_without_a_clock_gives_up_after_its_startup_timeout():
     run = MemoryRun(sc, hand_design(sc, 0.3), T=10, skip=(0, 2, 3, 4, 5))
     run.run(clock=False)
     e = run.results[1]
-    assert isinstance(e, RunError) and str(e) == f"follower 1: no grant from the clock within {AGENT_STARTUP_TIMEOUT:g} s"
+    assert isinstance(e, RunError) and str(e) == (
+        f"follower 1: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its liveliness token never seen: "
+        "check --connect, and that the clock listens there); agents not seen either: 2, 4"), e
     assert AGENT_STARTUP_TIMEOUT < run.time.monotonic() < AGENT_STARTUP_TIMEOUT + 1
 
 

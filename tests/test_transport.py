@@ -469,3 +469,16 @@ def test_open_bus_turns_a_session_that_cannot_open_into_a_run_error(sock_dir):
         with open_bus(RuntimeOptions(listen=(f"unixsock-stream/{sock_dir / 'no' / 'dir.sock'}",))):
             pass
     assert "cannot open the Zenoh session" in str(e.value) and "dir.sock" in str(e.value)
+
+
+def test_a_session_says_where_it_really_listens():
+    """``listen tcp/127.0.0.1:0`` binds a free port: ``locators()`` names it (the clock prints it
+    on its ``listening`` line, for agents started elsewhere)."""
+    import re
+
+    from poscon.shared.transport.options import RuntimeOptions
+    from poscon.shared.transport.zenoh_bus import open_bus
+
+    with open_bus(RuntimeOptions(listen=("tcp/127.0.0.1:0",), run_id="loc"), locators=True) as bus:
+        found = bus.locators()
+    assert len(found) == 1 and re.fullmatch(r"tcp/127\.0\.0\.1:\d+", found[0]) and not found[0].endswith(":0"), found

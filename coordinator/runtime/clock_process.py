@@ -119,8 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     failures: list[str] = []
     try:
         with SignalStop(stop) as sig:
-            with open_bus(opts, identity=CLOCK, acl=acl) as bus:
-                print(f"listening {' '.join(opts.listen) or '-'}", flush=True)
+            with open_bus(opts, identity=CLOCK, acl=acl, locators=True) as bus:
+                # where it really listens (a port 0 resolved): what agents elsewhere connect to
+                print(f"listening {' '.join(bus.locators() or opts.listen) or '-'}", flush=True)
                 if sink is not None:
                     # the agents start now: Rerun's start-up (import, connect) overlaps theirs, not step 0
                     sink.ready(SINK_READY_WAIT)

@@ -211,6 +211,19 @@ class ZenohBus(CallbackErrors):
         """The GIL-state pin (``gilpin``) every subscriber callback calls first, or None."""
         return self._pin
 
+    def locators(self) -> list[str]:
+        """The endpoints this session listens on as bound (a port 0 resolved), from its admin space
+        (``open_bus(..., locators=True)``); empty if it cannot tell."""
+        try:
+            for reply in self._s.get(f"@/{self._s.info.zid()}/*", timeout=2.0):
+                if reply.ok is not None:
+                    found = json.loads(reply.ok.payload.to_bytes()).get("locators")
+                    if found:
+                        return [str(x) for x in found]
+        except (zenoh.ZError, ValueError, TypeError):
+            pass
+        return []
+
     @staticmethod
     def _direct(cb: Callable[["zenoh.Sample"], None]) -> "zenoh.handlers.Callback":
         """Run ``cb`` on the zenoh thread that received the sample (``indirect=False``).
@@ -288,13 +301,18 @@ class ZenohBus(CallbackErrors):
 
 
 @contextmanager
-def open_bus(opts: RuntimeOptions, *, identity: str | None = None,
-             acl: dict[str, Any] | None = None) -> Iterator[ZenohBus]:
+def open_bus(opts: RuntimeOptions, *, identity: str | None = None, acl: dict[str, Any] | None = None,
+             locators: bool = False) -> Iterator[ZenohBus]:
     """A ZenohBus for the flags, closed on the way out whatever happens. It pins the thread states
     of zenoh's threads (``gilpin``) only if ``opts.pin_threads``. ``identity`` (a process name of
-    ``acl.py``) and ``acl`` (``acl.run_acl``) matter only under ``opts.secure``: see ``zenoh_config``."""
+    ``acl.py``) and ``acl`` (``acl.run_acl``) matter only under ``opts.secure``: see ``zenoh_config``.
+    ``locators``: the session can say where it actually listens (``ZenohBus.locators``; it opens
+    Zenoh's read-only admin space, so any session that reaches it can read that too)."""
+    conf = zenoh_config(opts, identity=identity, acl=acl)
+    if locators:
+        conf.insert_json5("adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}')
     try:
-        session = zenoh.open(zenoh_config(opts, identity=identity, acl=acl))
+        session = zenoh.open(conf)
     except zenoh.ZError as e:
         raise RunError(f"cannot open the Zenoh session ({opts.mode or 'peer'} mode, listen "
                        f"{list(opts.listen) or '-'}, connect {list(opts.connect) or '-'}): {e}") from None
