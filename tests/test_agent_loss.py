@@ -251,9 +251,14 @@ def test_a_frozen_follower_under_a_link_timeout_does_not_stop_the_run(tmp_path):
     plan = write_plan(tmp_path, '[[fault]]\nkind = "freeze"\nagent = 3\nstep = 80\nseconds = 1.0\n')
     t0 = time.monotonic()
     cp, out, _ = launch(tmp_path, SC, "--steps", "300", "--faults", str(plan), "--link-timeout", "0.2",
-                        "--on-agent-loss", "continue")
+                        "--on-agent-loss", "continue", rerun=("--rerun", "save"))
     assert cp.returncode == 0, cp.stderr
     assert time.monotonic() - t0 >= 1.0
+    from tests.rerun_support import read_recording
+    events = [t[0] for _, t in read_recording(out / "run.rrd")["/events"]["TextLog:text"]]
+    assert any("follower 3 stopped (SIGSTOP) for 1 s at step 80" in e for e in events), events
+    late = sum(d.get("late", 0) for d in (summary(out)["dropped"]["by_agent"] or {}).values() if d)
+    assert (late > 0) == any("came after it had gone on without them" in e for e in events), (late, events)
     traj = load_trajectory(out)
     drops = traj.arrays()["fault_drops"]
     assert len(drops) > 0 and {3} & set(drops[:, 1].tolist()), drops  # links from 3 were given up

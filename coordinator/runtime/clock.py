@@ -123,10 +123,13 @@ class Clock:
     def __init__(self, sc: Scenario, bus: Bus, run_id: str, T: int, seed: int | None, *, deadline: float,
                  options: ClockOptions = ClockOptions(), recorder: Recorder | None = None,
                  time: TimeSource = SYSTEM_TIME, on_progress: Callable[[int, int], None] | None = None,
-                 faults: FaultRealization | None = None, design: Design | None = None) -> None:
+                 faults: FaultRealization | None = None, design: Design | None = None,
+                 freezes: tuple[tuple[int, int, float], ...] = ()) -> None:
         """``faults``: the run's fault realization (``runtime.faults.run_realization``), given to
         the recorder as well (a recorder made here gets it). ``design``: the run's, whose
-        followers' parts their Ready digests must match (None: not compared)."""
+        followers' parts their Ready digests must match (None: not compared). ``freezes``: the
+        plan's (follower, step, seconds), told to the Rerun sink's events as their steps complete."""
+        self.freezes = sorted(freezes, key=lambda f: f[1])
         self.sc, self.bus, self.run_id, self.T, self.seed = sc, bus, run_id, T, seed
         self.deadline, self.rate, self.startup_timeout = deadline, options.rate, options.startup_timeout
         self.window = options.grant_window
@@ -338,9 +341,17 @@ class Clock:
                 span[3] = 1
                 self.rejoin_ready.discard(a)
                 self.rejoin_pub[a].put(codec.encode(Rejoin(run_id=self.run_id, sender=a, step=b, row=self.held[a])))
+                self._event(b, "rejoin", f"{agent_name(a)} rejoins at step {b} from its held state")
                 if self.started:
                     self._grant()
                 return
+
+    def _event(self, k: int, kind: str, text: str) -> None:
+        """A line in the Rerun view's events (``RerunSink.fault_event``: thread-safe) for what the
+        record does not hold."""
+        sink = self.recorder.sink
+        if sink is not None and hasattr(sink, "fault_event"):
+            sink.fault_event(k, kind, text)
 
     def _declare_lost(self, i: int, s: int) -> None:
         """``--on-agent-loss continue``: follower i, whose row of step s is missing past the
@@ -370,6 +381,8 @@ class Clock:
         self.faults.lose(i, s)
         self.gone.add(i)
         self.declared.add(i)
+        self._event(s, "crash", f"{agent_name(i)} lost at step {s} (no state past the deadline): the run goes on "
+                                "without it (--on-agent-loss continue)")
 
     def _hold(self, fid: int, first: int, rows: np.ndarray) -> np.ndarray:
         """rows of follower fid, with u = NaN in the row of an absence's first step (kept as held)."""
@@ -581,6 +594,9 @@ class Clock:
         # one step held back while the run goes: a follower's link losses of step k come with its
         # row of step k + 1, and the recorder writes no fault row of a step it has passed
         self.recorder.completed(lc if over else lc - 1)
+        while self.freezes and self.freezes[0][1] <= lc:
+            i, k, s = self.freezes.pop(0)
+            self._event(k, "freeze", f"{agent_name(i)} stopped (SIGSTOP) for {s:g} s at step {k}")
         if self.on_progress is not None and self.started and (done or now - self.last_report > PROGRESS_PERIOD):
             self.on_progress(lc, self.T)
             self.last_report = now
@@ -666,6 +682,11 @@ class Clock:
                 break
             self.time.wait(self.wake, left)
             self.wake.clear()
+        with self.lock:
+            late = {a: d.get("late", 0) for a, d in self.reports.items() if d.get("late")}
+        for a, n in sorted(late.items()):
+            self._event(self.last_complete, "late", f"{agent_name(a)} discarded {n} neighbour state(s) that came "
+                                                    "after it had gone on without them (--link-timeout)")
 
     def outcome(self) -> Outcome:
         """What the run's record needs to know from the clock (after ``run``)."""

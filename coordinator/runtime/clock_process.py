@@ -127,7 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     sink.ready(SINK_READY_WAIT)
                 clock = Clock(sc, bus, opts.run_id, T, args.seed, deadline=opts.deadline, options=pacing,
                               recorder=recorder, on_progress=_print_progress if args.progress else None,
-                              faults=faults, design=design)
+                              faults=faults, design=design,
+                              freezes=() if plan is None else tuple((f.agent, f.step, f.seconds) for f in plan.freezes))
                 sig.also_wake(clock.wake)
                 clock.start()
                 quiet_gc()

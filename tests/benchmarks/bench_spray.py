@@ -51,7 +51,7 @@ def one(tmp: Path, n: int, rate: int, steps: int, shm: bool) -> bool:
     finally:
         if p.poll() is None:
             p.kill()
-    print(f"\n== shared memory {'on (default)' if shm else 'off'}: {sum(tally.sent.values())} messages in "
+    print(f"\n== shared memory {'on (Zenoh default)' if shm else 'off (poscon default)'}: {sum(tally.sent.values())} messages in "
           f"{tally.seconds:.2f} s ({sum(tally.sent.values()) / tally.seconds:,.0f}/s), spray ended at step {k}")
     ok = rc == 0
     print(f"exit {rc}" + ("" if ok else f": {err[-400:]}"))
