@@ -96,6 +96,23 @@ def assert_nothing_left(hosts: Namespaces, run_id: str) -> None:
     assert all(p == [] for p in hosts.pids().values()), f"processes left in the namespaces: {hosts.pids()}"
 
 
+def cut_for(hosts: Namespaces, a: str, b: str, seconds: float) -> None:
+    """Cut the link between namespaces a and b for ``seconds``; healed whatever happens."""
+    hosts.cut(a, b)
+    try:
+        time.sleep(seconds)
+    finally:
+        hosts.heal(a, b)
+
+
+def end_launch(hosts: Namespaces, p: subprocess.Popen, run_id: str) -> None:
+    """Kill a launch still running, then check that nothing of its run is left anywhere."""
+    if p.poll() is None:
+        p.kill()
+        p.wait(timeout=10)
+    assert_nothing_left(hosts, run_id)
+
+
 def launch(hosts: Namespaces, path: Path, run_id: str) -> subprocess.CompletedProcess:
     try:
         return subprocess.run(CLI + ["launch", str(path), "--rerun", "off", "--quiet"], capture_output=True,
@@ -258,27 +275,17 @@ def test_a_three_second_cut_mid_run_stops_it_naming_the_unreachable_agents(hosts
     p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     cut_at = None
-    healed = True
     try:
         progress = Progress(p)
         assert progress.wait_for_step(1, WAIT), progress.text()
         stdout_lines = [p.stdout.readline() for _ in range(4)]  # the placement: which agents are on b
         on_b = [w.strip(",") for w in stdout_lines[2].split(":")[-1].split()]
         cut_at = time.monotonic()
-        hosts.cut(a, b)
-        healed = False
-        time.sleep(3.0)  # the cut's length
-        hosts.heal(a, b)
-        healed = True
+        cut_for(hosts, a, b, 3.0)
         p.wait(timeout=LEASE + DEADLINE + TEARDOWN)
         stopped = time.monotonic() - cut_at
     finally:
-        if not healed:
-            hosts.heal(a, b)
-        if p.poll() is None:
-            p.kill()
-            p.wait(timeout=10)
-        assert_nothing_left(hosts, run_id)
+        end_launch(hosts, p, run_id)
     assert p.returncode == 1, progress.text()
     assert stopped < LEASE + DEADLINE + TEARDOWN
     print(f"cut to launcher exit: {stopped:.1f} s; {progress.text()}")
@@ -323,23 +330,13 @@ def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_repl
     a, b, _ = hosts.names
     p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
-    healed = True
     try:
         progress = Progress(p)
         assert progress.wait_for_step(100, WAIT), progress.text()
-        hosts.cut(a, b)
-        healed = False
-        time.sleep(3.0)
-        hosts.heal(a, b)
-        healed = True
+        cut_for(hosts, a, b, 3.0)
         p.wait(timeout=WAIT)
     finally:
-        if not healed:
-            hosts.heal(a, b)
-        if p.poll() is None:
-            p.kill()
-            p.wait(timeout=10)
-        assert_nothing_left(hosts, run_id)
+        end_launch(hosts, p, run_id)
     assert p.returncode == 0, progress.text()
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "ok" and s["runtime"]["last_complete_step"] == T
