@@ -256,7 +256,7 @@ def test_a_frozen_follower_under_a_link_timeout_does_not_stop_the_run(tmp_path):
     assert time.monotonic() - t0 >= 1.0
     from tests.rerun_support import read_recording
     events = [t[0] for _, t in read_recording(out / "run.rrd")["/events"]["TextLog:text"]]
-    assert any("follower 3 stopped (SIGSTOP) for 1 s at step 80" in e for e in events), events
+    assert any(e == "step 80: follower 3 stopped (SIGSTOP) for 1 s" for e in events), events
     late = sum(d.get("late", 0) for d in (summary(out)["dropped"]["by_agent"] or {}).values() if d)
     assert (late > 0) == any("came after it had gone on without them" in e for e in events), (late, events)
     traj = load_trajectory(out)

@@ -341,7 +341,7 @@ class Clock:
                 span[3] = 1
                 self.rejoin_ready.discard(a)
                 self.rejoin_pub[a].put(codec.encode(Rejoin(run_id=self.run_id, sender=a, step=b, row=self.held[a])))
-                self._event(b, "rejoin", f"{agent_name(a)} rejoins at step {b} from its held state")
+                self._event(b, "rejoin", f"{agent_name(a)} rejoins from its held state")
                 if self.started:
                     self._grant()
                 return
@@ -381,8 +381,8 @@ class Clock:
         self.faults.lose(i, s)
         self.gone.add(i)
         self.declared.add(i)
-        self._event(s, "crash", f"{agent_name(i)} lost at step {s} (no state past the deadline): the run goes on "
-                                "without it (--on-agent-loss continue)")
+        self._event(s, "crash", f"{agent_name(i)} lost (no state past the deadline): the run goes on without it "
+                                "(--on-agent-loss continue)")
 
     def _hold(self, fid: int, first: int, rows: np.ndarray) -> np.ndarray:
         """rows of follower fid, with u = NaN in the row of an absence's first step (kept as held)."""
@@ -596,7 +596,7 @@ class Clock:
         self.recorder.completed(lc if over else lc - 1)
         while self.freezes and self.freezes[0][1] <= lc:
             i, k, s = self.freezes.pop(0)
-            self._event(k, "freeze", f"{agent_name(i)} stopped (SIGSTOP) for {s:g} s at step {k}")
+            self._event(k, "freeze", f"{agent_name(i)} stopped (SIGSTOP) for {s:g} s")
         if self.on_progress is not None and self.started and (done or now - self.last_report > PROGRESS_PERIOD):
             self.on_progress(lc, self.T)
             self.last_report = now
