@@ -50,6 +50,8 @@ class AgentBase:
     """The experiment digest our Ready carries (``model.digest``), set by the subclass."""
     rejoining = False
     """A follower restarted after its crash: its Ready says so, and it waits for the clock's Rejoin."""
+    connect_to: tuple[str, ...] = ()
+    """The endpoints the process connects to (set by its program), for a start-up error."""
 
     def __init__(self, bus: Bus, run_id: str, T: int, deadline: float, *, time: TimeSource = SYSTEM_TIME) -> None:
         self.bus, self.run_id, self.T, self.deadline, self.time = bus, run_id, T, deadline, time
@@ -197,8 +199,9 @@ class AgentBase:
                                step=self.last_step)
             if not self.clock_seen and now - self.last_heard > AGENT_STARTUP_TIMEOUT:
                 missing = sorted(self.peers - self.present)
+                where = f"connecting to {', '.join(self.connect_to)}" if self.connect_to else "no --connect given"
                 raise RunError(f"{self.name}: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its "
-                               "liveliness token never seen: check --connect, and that the clock listens there)"
+                               f"liveliness token never seen; {where}: check that the clock listens there)"
                                + (f"; agents not seen either: {', '.join(map(str, missing))}" if missing else ""),
                                agent="clock", step=-1)
             if self.started_at is None and now - self.last_heard > AGENT_STARTUP_TIMEOUT:

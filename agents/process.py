@@ -121,6 +121,7 @@ def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions, i
     with SignalStop(stop) as sig:
         with open_bus(opts, identity=identity, acl=acl) as bus:
             agent = agent_factory(bus)
+            agent.connect_to = opts.connect
             sig.also_wake(agent.wake)
             agent.start()
             quiet_gc()

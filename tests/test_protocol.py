@@ -217,8 +217,8 @@ def test_an_agent_without_a_clock_gives_up_after_its_startup_timeout():
     run.run(clock=False)
     e = run.results[1]
     assert isinstance(e, RunError) and str(e) == (
-        f"follower 1: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its liveliness token never seen: "
-        "check --connect, and that the clock listens there); agents not seen either: 2, 4"), e
+        f"follower 1: never reached the clock within {AGENT_STARTUP_TIMEOUT:g} s (its liveliness token never seen; "
+        "no --connect given: check that the clock listens there); agents not seen either: 2, 4"), e
     assert AGENT_STARTUP_TIMEOUT < run.time.monotonic() < AGENT_STARTUP_TIMEOUT + 1
 
 

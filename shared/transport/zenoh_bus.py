@@ -314,8 +314,10 @@ def open_bus(opts: RuntimeOptions, *, identity: str | None = None, acl: dict[str
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as e:
+        # Zenoh's message ends with the Rust source location: of no use to the user
+        why = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(e)).strip()
         raise RunError(f"cannot open the Zenoh session ({opts.mode or 'peer'} mode, listen "
-                       f"{list(opts.listen) or '-'}, connect {list(opts.connect) or '-'}): {e}") from None
+                       f"{list(opts.listen) or '-'}, connect {list(opts.connect) or '-'}): {why}") from None
     bus = ZenohBus(session, ThreadStatePin() if opts.pin_threads else None)
     try:
         yield bus
