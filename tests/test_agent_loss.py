@@ -99,7 +99,7 @@ def test_a_link_that_does_not_deliver_is_named_when_the_step_stalls(loss):
     assert err is not None and err.agent == "follower 3", err
     assert "follower 3 waits for the state of step" in str(err) and "link 2 -> 3 does not deliver" in str(err), err
     assert ("--link-timeout" in str(err)) == (loss == "continue")  # continue cannot go on without it
-    assert run.clock.spans == []  # nobody declared lost: follower 3 said it was waiting
+    assert run.clock.away.spans == []  # nobody declared lost: follower 3 said it was waiting
 
 
 def test_with_a_link_timeout_a_cut_link_is_recorded_and_the_run_goes_on():

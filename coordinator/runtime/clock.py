@@ -50,6 +50,7 @@ from typing import Callable
 
 import numpy as np
 
+from poscon.coordinator.runtime.absences import Absences
 from poscon.coordinator.runtime.faults import PlannedFaults
 from poscon.coordinator.runtime.recorder import Outcome, Recorder
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
@@ -145,34 +146,16 @@ class Clock:
         self.ring = MAX_WINDOW + 1
         """Steps kept per open-step table (``got``, ``count``, ``recent``): more than any window."""
         self.design = design
-        self.spans: list[list[int]] = [] if faults is None else [[i, a, b, 0, a + 1] for i, a, b in faults.absent.tolist()]
-        """[i, a, b, rejoined, excused from] per absence of follower i: from a to b (b = T: for good).
-        A planned crash files its row of step a and is excused from a + 1; a follower declared lost
-        (``--on-agent-loss continue``) is excused from a, b = T until it rejoins."""
         self.on_loss = options.on_agent_loss
         if self.on_loss == "continue" and self.faults is None:
             # the links of a lost follower are dropped through the grants' masks: an empty plan's
             from poscon.shared.model.fault_realization import realization_from_arrays
             self.faults = PlannedFaults(realization_from_arrays({}, sc, self.sigma, source="no plan"), sc, T, self.sigma)
-        self.gone: set[int] = set()
-        """Followers declared lost and not back (``Grant.gone``)."""
-        self.recent: dict[int, np.ndarray] | None = None
-        if self.on_loss == "continue":
-            # the last MAX_WINDOW + 1 rows of every agent (x0 for the leader): what a lost
-            # follower's held state is computed from
-            self.recent = {a: np.zeros((self.ring, self.shapes.n0 if a == keys.LEADER_ID else self.shapes.row_width(a)))
-                           for a in self.agents}
-        self.held: dict[int, np.ndarray] = {}
-        """follower -> its record row of its absence's first step, as sent (what it resumes from)."""
-        self.held_nan: dict[int, np.ndarray] = {}
-        """The same with u = NaN: its record row at every step it is absent."""
-        self.rejoin_ready: set[int] = set()
-        self.declared: set[int] = set()
-        """Followers ever declared lost (their absences go into the record as they pass)."""
+        self.away = Absences(self.shapes, T, self.ring, None if faults is None else faults.absent, self.agents,
+                             keep_recent=self.on_loss == "continue")
+        """Crashes, losses and rejoins: who is excused at which steps, and what they are held at."""
         self.waits: dict[int, tuple[int, tuple[int, ...]]] = {}
         """follower -> (k, js): the step it last said it was stuck at, and whose states it waited for."""
-        self.lost_seen: dict[tuple[int, int], set[int]] = {}
-        """(k, follower) -> the in-neighbours it reported lost at step k (recent steps only)."""
         self._digests: dict[int, tuple[tuple[str, str], ...]] = {}
         # which agents delivered each open step: a ring over the at most W open steps
         self.got = np.zeros((self.ring, len(self.agents)), dtype=bool)
@@ -209,7 +192,7 @@ class Clock:
         for a in self.sc.ids:
             self.bus.subscribe(keys.record(rid, a), partial(self._on_record, a))
         self.bus.subscribe_keyed(keys.ready_sub(rid), self._on_ready)
-        rejoiners = self.sc.ids if self.on_loss == "continue" else {s[0] for s in self.spans}
+        rejoiners = self.sc.ids if self.on_loss == "continue" else {s[0] for s in self.away.spans}
         self.rejoin_pub = {i: self.bus.publisher(keys.rejoin(rid, i)) for i in rejoiners}
         self.bus.subscribe_keyed(keys.report_sub(rid), self._on_report)
         self.bus.token(keys.alive_clock(rid))
@@ -247,7 +230,7 @@ class Clock:
                 self._maybe_start()
             else:
                 self.present.discard(who)
-                if self._planned_leave(who):
+                if (self.on_loss == "continue" and who != keys.LEADER_ID) or self.away.away(who, self.last_complete):
                     return  # its crash: the plan excuses it
                 if not self.done:
                     s = self.last_complete + 1
@@ -272,7 +255,7 @@ class Clock:
                     self._abort(f"{agent_name(a)} asked to rejoin (--rejoin) during the roll call: a run "
                                 "that has not started is joined without --rejoin", agent_name(a))
                 elif m.rejoin:
-                    self.rejoin_ready.add(a)
+                    self.away.rejoin_ready.add(a)
                     self._maybe_rejoin(a)
                 else:
                     self.ready.add(a)
@@ -305,46 +288,31 @@ class Clock:
                     f"{', '.join(diff)})", agent_name(a))
         return False
 
+    def _maybe_start(self) -> None:
+        if self.started or self.error is not None:
+            return
+        if len(self.ready) == self.full and len(self.present) == self.full:
+            self.started = True
+            self.t_start = self.last_progress = self.time.monotonic()
+            self.t_start_wall = self.time.wall()
+            self._grant()
+
     # -- crashes and rejoins -------------------------------------------------------------------
-
-    def _planned_leave(self, a: int) -> bool:
-        """Whether agent a's token may go: a planned absence of it has not ended. Lock held."""
-        return (self.on_loss == "continue" and a != keys.LEADER_ID) or any(
-            i == a and self.last_complete < b and not back for i, _, b, back, _ in self.spans)
-
-    def _excused(self, k: int) -> int:
-        """How many followers are absent at step k after their row of the absence's first step."""
-        return len(self._excused_ids(k)) if self.spans else 0
-
-    def _excused_ids(self, k: int) -> list[int]:
-        # b = T: absent to the end, the final step T included (no one files its row T)
-        return [i for i, _, b, _, ex in self.spans if ex <= k < (b if b < self.T else self.T + 1)]
-
-    def _cap(self, upto: int) -> int:
-        """upto, or less: no step at which a crashed follower resumes before it has rejoined."""
-        for i, _, b, back, _ in self.spans:
-            if not back and b < self.T:
-                upto = min(upto, b - 1)
-        return upto
 
     def _maybe_rejoin(self, a: int) -> None:
         """Tell follower a where to resume once its rejoin Ready is in and its token seen. Lock held."""
-        if a not in self.rejoin_ready or a not in self.present:
+        if a not in self.away.rejoin_ready or a not in self.present:
             return
-        for span in self.spans:
-            i, start, b, back, ex = span
-            if i == a and not back and ex == start and b == self.T:  # declared lost: back after what was granted
-                b = span[2] = self.upto + 1
-                self.faults.back(a, b)
-                self.gone.discard(a)
-            if i == a and not back and b < self.T and self.last_complete >= start and a in self.held:
-                span[3] = 1
-                self.rejoin_ready.discard(a)
-                self.rejoin_pub[a].put(codec.encode(Rejoin(run_id=self.run_id, sender=a, step=b, row=self.held[a])))
-                self._event(b, "rejoin", f"{agent_name(a)} rejoins from its held state")
-                if self.started:
-                    self._grant()
-                return
+        got = self.away.rejoin(a, self.last_complete, self.upto)
+        if got is None:
+            return
+        b, lost = got
+        if lost:
+            self.faults.back(a, b)
+        self.rejoin_pub[a].put(codec.encode(Rejoin(run_id=self.run_id, sender=a, step=b, row=self.away.held[a])))
+        self._event(b, "rejoin", f"{agent_name(a)} rejoins from its held state")
+        if self.started:
+            self._grant()
 
     def _event(self, k: int, kind: str, text: str) -> None:
         """A line in the Rerun view's events (``RerunSink.fault_event``: thread-safe) for what the
@@ -366,47 +334,14 @@ class Clock:
         k = s - 1
         p = int(self.sigma[k])
         cut = {int(j) for j, r in self.faults.real.dropped(k).tolist() if r == i} if self.faults is not None else set()
-        cut |= set(self._excused_ids(k)) | self.lost_seen.get((k, i), set())
+        cut |= set(self.away.excused_ids(k)) | self.away.lost_seen.get((k, i), set())
         used = [j for j in neighbours(self.sc.graphs[p], i) if j not in cut]
-        wsl = {j: self.shapes.row_slices(j).w for j in used if j != keys.LEADER_ID}
-        nbr_w = [self.recent[j][k % self.ring] if j == keys.LEADER_ID else self.recent[j][k % self.ring][wsl[j]]
-                 for j in used]
-        row = held_row(self.sc, self.shapes, self.design.for_follower(i), self.design.mu, i,
-                       self.recent[i][k % self.ring], nbr_w)
-        self.held[i] = row
-        nan = row.copy()
-        nan[self.shapes.row_slices(i).u] = np.nan
-        self.held_nan[i] = nan
-        self.spans.append([i, s, self.T, 0, s])
+        prev, nbr_w = self.away.inputs_of_step(i, k, used)
+        self.away.declare_lost(i, s, held_row(self.sc, self.shapes, self.design.for_follower(i), self.design.mu, i,
+                                              prev, nbr_w))
         self.faults.lose(i, s)
-        self.gone.add(i)
-        self.declared.add(i)
         self._event(s, "crash", f"{agent_name(i)} lost (no state past the deadline): the run goes on without it "
                                 "(--on-agent-loss continue)")
-
-    def _hold(self, fid: int, first: int, rows: np.ndarray) -> np.ndarray:
-        """rows of follower fid, with u = NaN in the row of an absence's first step (kept as held)."""
-        for i, a, b, _, ex in self.spans:
-            if i == fid and ex > a and first <= a < first + len(rows):
-                row = rows[a - first]
-                self.held[fid] = row.copy()
-                nan = row.copy()
-                nan[self.shapes.row_slices(fid).u] = np.nan
-                self.held_nan[fid] = nan
-                rows = rows.copy()
-                rows[a - first] = nan
-                if self.rejoin_ready:
-                    self._maybe_rejoin(fid)
-        return rows
-
-    def _maybe_start(self) -> None:
-        if self.started or self.error is not None:
-            return
-        if len(self.ready) == self.full and len(self.present) == self.full:
-            self.started = True
-            self.t_start = self.last_progress = self.time.monotonic()
-            self.t_start_wall = self.time.wall()
-            self._grant()
 
     # -- steps ---------------------------------------------------------------------------------
 
@@ -420,8 +355,8 @@ class Clock:
         first = self.last_complete + 1
         if self.faults is not None:
             upto = self.faults.limit(first, upto)
-            if self.spans:
-                upto = self._cap(upto)
+            if self.away:
+                upto = self.away.cap(upto)
         if upto <= self.upto and self.grants_sent and not again:
             return
         self.t_grant = self.time.monotonic()
@@ -435,7 +370,7 @@ class Clock:
         self.grants_sent += 1
         self.grant_pub.put(codec.encode(Grant(run_id=self.run_id, upto=upto, first=first, sigma=sig,
                                               window=self.window, drops=drops, delays=delays,
-                                              gone=tuple(sorted(self.gone)))))
+                                              gone=tuple(sorted(self.away.gone)))))
 
     def _take(self, a: int, s: int) -> bool:
         """Whether agent a's state of step s belongs to the run (else it is counted). Lock held."""
@@ -460,11 +395,9 @@ class Clock:
         else:
             for i in keep:
                 store(first + i, rows[i:i + 1])
-        if self.recent is not None:
-            for i in keep:
-                self.recent[a][(first + i) % self.ring] = rows[i]
+        self.away.remember(a, first, rows, keep)
         s = self.last_complete + 1
-        if s <= self.T and self.count[s % self.ring] == self.full - self._excused(s):
+        if s <= self.T and self.count[s % self.ring] == self.full - self.away.excused(s):
             self._completed()
 
     def _on_record(self, fid: int, payload: bytes) -> None:
@@ -476,7 +409,11 @@ class Clock:
                 if m.lost and self.error is None and self._fresh(fid, m.first, len(m.rows)):
                     # before the rows: a step's losses are in the record before the step completes
                     self._file_losses(fid, m.lost)
-                rows = self._hold(fid, m.first, m.rows) if self.spans else m.rows
+                rows = m.rows
+                if self.away:
+                    rows, took = self.away.hold(fid, m.first, rows)
+                    if took and self.away.rejoin_ready:
+                        self._maybe_rejoin(fid)
                 self._file(fid, m.first, rows, partial(self.recorder.add_rows, fid))
 
     def _fresh(self, a: int, first: int, n: int) -> bool:
@@ -497,12 +434,11 @@ class Clock:
             if self.last_complete <= k <= min(self.upto, self.T - 1) and \
                     j in neighbours(self.sc.graphs[int(self.sigma[k])], fid):
                 rows.append((k, j, fid))
-                if self.recent is not None:
-                    self.lost_seen.setdefault((k, fid), set()).add(j)
             else:
                 self.drops.add("wrong_step")
         if rows:
             self.recorder.add_faults(drops=np.array(rows, dtype=np.int64))
+            self.away.remember_losses(fid, rows)
 
     def _on_leader(self, payload: bytes) -> None:
         b = codec.decode_or_drop(self.drops, codec.decode_leader_block, payload, self.shapes, self.run_id)
@@ -513,18 +449,16 @@ class Clock:
     def _completed(self) -> None:
         """Advance last_complete over every complete step; grant or finish. Caller holds the lock."""
         k = self.last_complete
-        while k < self.T and self.count[(k + 1) % self.ring] == self.full - self._excused(k + 1):
+        while k < self.T and self.count[(k + 1) % self.ring] == self.full - self.away.excused(k + 1):
             k += 1
             self.count[k % self.ring] = 0
             self.got[k % self.ring] = False
-            if self.spans:
-                for i in self._excused_ids(k):  # absent: its held row (the simulator's record)
-                    self.recorder.add_rows(i, k, self.held_nan[i][None])
-                    if i in self.declared and k < self.T:  # a planned absence is in the realization
+            if self.away:
+                for i in self.away.excused_ids(k):  # absent: its held row (the simulator's record)
+                    self.recorder.add_rows(i, k, self.away.held_nan[i][None])
+                    if i in self.away.declared and k < self.T:  # a planned absence is in the realization
                         self.recorder.add_faults(absent=np.array([[i, k, k + 1]], dtype=np.int64))
-            if self.lost_seen and k % self.ring == 0:
-                for key in [key for key in self.lost_seen if key[0] < k - self.ring]:
-                    del self.lost_seen[key]
+            self.away.forget_losses(k)
         self.last_complete = k
         self.last_progress = self.time.monotonic()
         if k == self.T:
@@ -609,7 +543,7 @@ class Clock:
                 self._abort_roll_call()
         elif self.last_complete < self.upto and now >= self.last_progress + self.deadline:
             s = self.last_complete + 1
-            away = self._excused_ids(s)
+            away = self.away.excused_ids(s)
             missing = [a for a in self.agents if not self.got[s % self.ring, self.col[a]] and a not in away]
             # a follower stuck at s - 1 said whose states it waits for; one that said nothing is
             # gone (dead, frozen, or cut off from the clock)
@@ -621,7 +555,7 @@ class Clock:
                 self.last_progress = now
                 if self.error is None:
                     self._grant(again=True)  # the others learn it at once: masks and ``gone``
-                    if self.count[s % self.ring] == self.full - self._excused(s):
+                    if self.count[s % self.ring] == self.full - self.away.excused(s):
                         self._completed()
                 return
             names = ", ".join(agent_name(a) for a in missing)
@@ -643,9 +577,9 @@ class Clock:
 
     def _rejoin_overdue(self, now: float) -> bool:
         """Abort if the run waits at a crashed follower's resume step longer than a roll call may take."""
-        if not self.spans or self.last_complete != self.upto or now < self.last_progress + self.startup_timeout:
+        if not self.away or self.last_complete != self.upto or now < self.last_progress + self.startup_timeout:
             return False
-        late = [i for i, _, b, back, _ in self.spans if not back and b == self.upto + 1]
+        late = self.away.overdue(self.upto + 1)
         if late:
             self._abort(f"{agent_name(late[0])} did not rejoin at step {self.upto + 1} within "
                         f"{self.startup_timeout:g} s of its planned restart", agent_name(late[0]))
