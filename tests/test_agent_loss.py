@@ -30,7 +30,7 @@ from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import VERSION
 from tests.memory_run import MemoryRun, assert_prefix_of
 from tests.test_protocol import hand_design
-from tests.test_runtime import CLI, launch, run_processes, summary, wait_gone
+from tests.test_runtime import CLI, assert_same_record, launch, run_processes, summary, wait_gone
 
 SC = "paper-repaired"
 
@@ -270,10 +270,7 @@ def test_a_frozen_follower_under_a_link_timeout_does_not_stop_the_run(tmp_path):
     cp2 = subprocess.run(CLI + ["simulate", SC, "--steps", "300", "--faults-from", str(out), "--out", str(replay),
                                 "--no-figures"], capture_output=True, text=True, timeout=120)
     assert cp2.returncode == 0, cp2.stderr
-    a, b = np.load(out / "trajectory.npz"), np.load(replay / "trajectory.npz")
-    assert set(a.files) == set(b.files)
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k, strict=True)
+    assert_same_record(out, replay)
 
 
 def proc_argv(pid: int) -> list[str]:

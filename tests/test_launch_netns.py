@@ -121,11 +121,12 @@ def launch(hosts: Namespaces, path: Path, run_id: str) -> subprocess.CompletedPr
         assert_nothing_left(hosts, run_id)
 
 
-def assert_equals_simulate(out: Path, scenario: str, steps: int, seed: int, tmp: Path) -> None:
-    """The run's trajectory.npz equals ``poscon simulate``'s with the same design, every array."""
+def assert_equals_simulate(out: Path, scenario: str, steps: int, seed: int, tmp: Path, *flags: str) -> None:
+    """The run's trajectory.npz equals ``poscon simulate``'s with the same design (and ``flags``,
+    e.g. ``--faults-from RUN_DIR``), every array."""
     sim = tmp / f"sim-{out.name}"
     cp = subprocess.run(CLI + ["simulate", scenario, "--steps", str(steps), "--seed", str(seed), "--design",
-                               str(out / "design.json"), "--out", str(sim), "--no-figures"],
+                               str(out / "design.json"), *flags, "--out", str(sim), "--no-figures"],
                         capture_output=True, text=True, timeout=WAIT)
     assert cp.returncode == 0, cp.stderr
     got, ref = np.load(out / "trajectory.npz"), np.load(sim / "trajectory.npz")
@@ -344,12 +345,4 @@ def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_repl
     assert len(record["fault_absent"]) > 0, "nobody was declared lost"
     if s["dropped"]["total"].get("revoked", 0):
         return  # the boundary case the record names: no exact replay to check
-    sim = tmp_path / "replay"
-    cp = subprocess.run(CLI + ["simulate", "paper-repaired", "--steps", str(T), "--seed", "5", "--design",
-                               str(out / "design.json"), "--faults-from", str(out), "--out", str(sim), "--no-figures"],
-                        capture_output=True, text=True, timeout=WAIT)
-    assert cp.returncode == 0, cp.stderr
-    got, want = np.load(out / "trajectory.npz"), np.load(sim / "trajectory.npz")
-    assert set(got.files) == set(want.files)
-    for key in want.files:
-        np.testing.assert_array_equal(got[key], want[key], err_msg=key, strict=True)
+    assert_equals_simulate(out, "paper-repaired", T, 5, tmp_path, "--faults-from", str(out))

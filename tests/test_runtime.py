@@ -98,6 +98,14 @@ def wait_gone(run_id: str, timeout: float) -> list[int]:
     return run_processes(run_id)
 
 
+def assert_same_record(a: Path, b: Path) -> None:
+    """Two run directories hold the same trajectory.npz: every array, bit for bit."""
+    x, y = np.load(a / "trajectory.npz"), np.load(b / "trajectory.npz")
+    assert set(x.files) == set(y.files)
+    for k in x.files:
+        np.testing.assert_array_equal(x[k], y[k], err_msg=k, strict=True)
+
+
 def assert_exact(run_dir: Path, sc, seed=None) -> None:
     """The run's trajectory.npz equals the simulator's, every array bit for bit."""
     traj = load_trajectory(run_dir)

@@ -16,7 +16,7 @@ import pytest
 
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import End, Grant, LeaderBlock, ObserverState
-from tests.test_runtime import CLI, run_processes, summary, wait_gone
+from tests.test_runtime import CLI, assert_same_record, run_processes, summary, wait_gone
 
 pytestmark = pytest.mark.slow
 
@@ -67,13 +67,6 @@ def finish(p: subprocess.Popen, run_id: str) -> tuple[str, str]:
         assert wait_gone(run_id, 10) == []
 
 
-def assert_same(a: Path, b: Path) -> None:
-    x, y = np.load(a / "trajectory.npz"), np.load(b / "trajectory.npz")
-    assert set(x.files) == set(y.files)
-    for k in x.files:
-        np.testing.assert_array_equal(x[k], y[k], err_msg=k, strict=True)
-
-
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("plain")
@@ -88,7 +81,7 @@ def test_a_secure_run_equals_the_plain_one(tmp_path, certs, plain):
     _, err = finish(p, run_id)
     assert p.returncode == 0, err
     assert summary(out)["runtime"]["transport"] == "tls"
-    assert_same(out, plain)
+    assert_same_record(out, plain)
 
 
 @pytest.mark.parametrize("who", ["no certificate", "another CA"])
@@ -122,7 +115,7 @@ def test_a_stranger_never_joins_and_the_clock_log_shows_it(tmp_path, certs, plai
         _, err = finish(p, run_id)
     assert p.returncode == 0, err
     assert heard == []
-    assert_same(out, plain)
+    assert_same_record(out, plain)
     if who == "another CA":
         assert "zenoh_link_tls" in err, err  # the clock's log: the refused handshake
 
@@ -162,4 +155,4 @@ def test_follower_3s_certificate_speaks_only_for_follower_3(tmp_path, certs, pla
     s = summary(out)
     assert s["status"] == "ok", s.get("error")
     assert "forged" not in s["dropped"]["total"], s["dropped"]
-    assert_same(out, plain)
+    assert_same_record(out, plain)

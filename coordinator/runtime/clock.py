@@ -53,6 +53,7 @@ import numpy as np
 from poscon.coordinator.runtime.absences import Absences
 from poscon.coordinator.runtime.faults import PlannedFaults
 from poscon.coordinator.runtime.recorder import Outcome, Recorder
+from poscon.shared.cli.args import AGENT_LOSS
 from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.digest import differences, experiment_digest
 from poscon.shared.model.fault_realization import FaultRealization
@@ -73,10 +74,6 @@ PROGRESS_PERIOD = 0.2
 """Seconds between two progress reports (``on_progress``)."""
 REPORT_WAIT = 2.0
 """After End, seconds (at most the deadline) to wait for the agents' reports."""
-
-
-AGENT_LOSS = ("stop", "continue")
-"""``--on-agent-loss``: what the run does when a follower's state stops coming (or its process ends)."""
 
 
 def agent_name(a: int) -> str:
@@ -449,16 +446,18 @@ class Clock:
     def _completed(self) -> None:
         """Advance last_complete over every complete step; grant or finish. Caller holds the lock."""
         k = self.last_complete
-        while k < self.T and self.count[(k + 1) % self.ring] == self.full - self.away.excused(k + 1):
+        away = self.away
+        while k < self.T and self.count[(k + 1) % self.ring] == self.full - (away.excused(k + 1) if away.spans else 0):
             k += 1
             self.count[k % self.ring] = 0
             self.got[k % self.ring] = False
-            if self.away:
-                for i in self.away.excused_ids(k):  # absent: its held row (the simulator's record)
-                    self.recorder.add_rows(i, k, self.away.held_nan[i][None])
-                    if i in self.away.declared and k < self.T:  # a planned absence is in the realization
+            if away.spans:
+                for i in away.excused_ids(k):  # absent: its held row (the simulator's record)
+                    self.recorder.add_rows(i, k, away.held_nan[i][None])
+                    if i in away.declared and k < self.T:  # a planned absence is in the realization
                         self.recorder.add_faults(absent=np.array([[i, k, k + 1]], dtype=np.int64))
-            self.away.forget_losses(k)
+            if away.lost_seen:
+                away.forget_losses(k)
         self.last_complete = k
         self.last_progress = self.time.monotonic()
         if k == self.T:

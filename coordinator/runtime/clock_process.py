@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from poscon.coordinator.viz.options import RerunOptions, add_rerun_args, options_from_args
-from poscon.shared.cli.args import add_runtime_args, runtime_options
+from poscon.shared.cli.args import add_agent_loss_arg, add_runtime_args, runtime_options
 from poscon.shared.cli.exits import EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import RunError
 from poscon.shared.wire.messages import DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT
@@ -46,9 +46,7 @@ def clock_parser(prog: str = "poscon clock") -> argparse.ArgumentParser:
     p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
                    help="fault plan (TOML [[fault]] tables) to apply, instead of the scenario's own; "
                         "followers need --delays if it delays links")
-    p.add_argument("--on-agent-loss", choices=("stop", "continue"), default="stop",
-                   help="a follower whose state stops coming past the deadline: stop the run (default), or "
-                        "continue without it (its links dropped, its state held; it may rejoin with --rejoin)")
+    add_agent_loss_arg(p)
     p.add_argument("--progress", action="store_true", help="print 'progress K T' lines on stdout")
     add_runtime_args(p)
     add_rerun_args(p)

@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Sequence
 
 from poscon.coordinator.viz.options import add_rerun_args, options_from_args, rerun_argv
-from poscon.shared.cli.args import add_process_args, process_kwargs
+from poscon.shared.cli.args import add_agent_loss_arg, add_process_args, process_kwargs
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK
 from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.transport.options import DEFAULT_DEADLINE, RuntimeOptions
@@ -390,9 +390,7 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", type=Path, default=None, metavar="PLAN",
                    help="fault plan (TOML [[fault]] tables: drop, bernoulli, gilbert, delay, crash, freeze), "
                         "instead of the scenario's own; equals poscon simulate --faults PLAN")
-    p.add_argument("--on-agent-loss", choices=("stop", "continue"), default="stop",
-                   help="a follower lost mid-run (its state missing past the deadline, or its process gone): "
-                        "stop the run (default), or continue without it, its links dropped and its state held")
+    add_agent_loss_arg(p)
     p.add_argument("--link-timeout", type=float, default=None, metavar="S",
                    help="a follower goes on without a neighbour state that has not come S seconds after it "
                         "could use it (recorded as a dropped link; replay with simulate --faults-from)")

@@ -45,6 +45,18 @@ def add_runtime_args(parser: argparse.ArgumentParser, *, run_id_required: bool =
     add_process_args(g)
 
 
+AGENT_LOSS = ("stop", "continue")
+"""``--on-agent-loss``: what a run does when a follower's state stops coming (or its process ends)."""
+
+
+def add_agent_loss_arg(parser: argparse.ArgumentParser) -> None:
+    """``--on-agent-loss stop|continue``, the clock's, which ``poscon run`` passes on."""
+    parser.add_argument("--on-agent-loss", choices=AGENT_LOSS, default="stop",
+                        help="a follower lost mid-run (its state missing past the deadline, or its process "
+                             "gone): stop the run (default), or continue without it, its links dropped and "
+                             "its state held (it may rejoin with poscon follower --rejoin)")
+
+
 def add_process_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     """The knobs of one runtime process (--sched, --pin-threads, --zenoh-set, --secure): also what a
     launcher takes once and passes on to every child (``process_kwargs``, ``RuntimeOptions.argv``)."""
