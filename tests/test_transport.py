@@ -442,7 +442,9 @@ FINALIZE = textwrap.dedent("""
         for _ in range(20):
             pub.put(b"m")
         done.wait(20)
-        n = len(rx.pin.threads) if rx.pin else 0
+    # counted once rx is closed: close() waits for running callbacks, and a probe still in flight
+    # can pin one more zenoh thread after `done` (seen once in CI: two states cleared, one counted)
+    n = len(rx.pin.threads) if rx.pin else 0
     print(n, flush=True)
 """)
 
