@@ -145,6 +145,12 @@ def test_partial_directory_readers(tmp_path, paper_run):
     run = poscon.open_run(out)
     assert run.steps == K and run.record["status"] == "running"
     assert_prefix_of(run, fref)
+    # its summary: the stub's status, the numbers of the K steps on disk, never "converged"
+    s = run.summary()
+    assert (s["status"], s["steps"], s["planned_steps"], s["complete"], s["converged"]) == ("running", K, T, False, False)
+    for fid, f in s["followers"].items():
+        assert f["min_state"] == fref.followers[int(fid)].x[:K + 1].min()
+    assert (s["faults"]["steps"], s["faults"]["drops"]) == (K, len(cut_record(real.arrays(), K)["fault_drops"]))
     for key, want in cut_record(real.arrays(), K).items():
         assert_array_equal(run.faults[key], want, strict=True)
     again = faults_from_run_dir(out, sc, switching_signal(sc, K))

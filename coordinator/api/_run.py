@@ -24,7 +24,7 @@ EXIT_OK, EXIT_INTERRUPTED = 0, 130  # as shared.cli.exits: that module is not im
 def open_run(run_dir: "str | Path") -> Trajectory:
     """Read a run directory (of ``poscon simulate`` or ``poscon run``, complete or partial) back:
     its arrays, scenario (seeded choices written out), design and ``summary.json`` as ``record``."""
-    from poscon.shared.record.rundir import read_run_dir
+    from poscon.shared.record.rundir import RUNNING, read_run_dir
 
     d = Path(run_dir)
     sc, design, rec = read_run_dir(d)
@@ -36,7 +36,13 @@ def open_run(run_dir: "str | Path") -> Trajectory:
         record = None  # a record cut short before its summary: the arrays still read
     except ValueError as e:
         raise ScenarioError(str(d / "summary.json"), f"not valid JSON: {e}") from None
-    return Trajectory.of(rec, scenario=sc, design=design, run_dir=d, record=record)
+    traj = Trajectory.of(rec, scenario=sc, design=design, run_dir=d)
+    if isinstance(record, dict) and record.get("status") == RUNNING:
+        # the clock has not finished it (still going, or killed): its stub says so, and what the
+        # arrays on disk hold is summarized here, as the clock would have at this step
+        planned = record.get("planned_steps")
+        record = {**record, **traj._computed_summary(planned if isinstance(planned, int) else None)}
+    return Trajectory.of(traj, scenario=sc, design=design, run_dir=d, record=record)
 
 
 def _flag(name: str, value: Any) -> list[str]:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, ContextManager
 
 from poscon import _faults, _inputs
 from poscon._trajectory import Trajectory
 
 if TYPE_CHECKING:
+    from poscon.coordinator.viz.figure_worker import FigureWorker
     from poscon.shared.model.gains import Design
     from poscon.shared.model.scenario import Scenario
 
@@ -34,22 +36,35 @@ def simulate(scenario: "Scenario | str | Path", *, steps: int | None = None, see
     _inputs.at_least("seed", seed, 0)
     sc = _inputs.with_controller(_inputs.scenario(scenario), controller)
     d = _inputs.run_design(design, sc)
-    from poscon.shared.model.seeded import switching_signal
-    from poscon.shared.sim.simulator import simulate as run_loop
+    with _figure_worker(out is not None and figures) as worker:  # matplotlib loads beside the loop
+        from poscon.shared.model.seeded import switching_signal
+        from poscon.shared.sim.simulator import simulate as run_loop
 
-    T = sc.steps if steps is None else steps
-    plan = _faults.chosen(sc, faults, faults_from)
-    real = _faults.realization(sc, switching_signal(sc, T, seed), seed, plan, faults_from)
-    rec = run_loop(sc, d, steps=T, seed=seed, progress=progress, faults=real)
-    # the scenario as run, so that its record (scenario.toml) runs the same again
-    as_run = sc.with_changes(steps=T, seed=sc.seed if seed is None else seed, faults=plan)
-    traj = Trajectory.of(rec, scenario=as_run, design=d)
-    return traj if out is None else write(traj, Path(out), figures=figures)
+        T = sc.steps if steps is None else steps
+        plan = _faults.chosen(sc, faults, faults_from)
+        real = _faults.realization(sc, switching_signal(sc, T, seed), seed, plan, faults_from)
+        rec = run_loop(sc, d, steps=T, seed=seed, progress=progress, faults=real)
+        # the scenario as run, so that its record (scenario.toml) runs the same again
+        as_run = sc.with_changes(steps=T, seed=sc.seed if seed is None else seed, faults=plan)
+        traj = Trajectory.of(rec, scenario=as_run, design=d)
+        return traj if out is None else write(traj, Path(out), figures=figures, worker=worker)
 
 
-def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None = None) -> Trajectory:
+def _figure_worker(wanted: bool) -> "ContextManager[FigureWorker | None]":
+    """A ``FigureWorker`` (started now) where figures will be drawn and a second core can draw
+    them, else nothing."""
+    if wanted:
+        from poscon.coordinator.viz.figure_worker import FigureWorker, worth_a_worker
+
+        if worth_a_worker():
+            return FigureWorker()
+    return contextlib.nullcontext()
+
+
+def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None = None,
+          worker: "FigureWorker | None" = None) -> Trajectory:
     """Write ``traj`` (of an in-process run: scenario and design known) as a run directory; returns
-    it with ``run_dir`` and ``record`` (the summary written) set."""
+    it with ``run_dir`` and ``record`` (the summary written) set. ``worker``: draws the figures."""
     from poscon.shared.record.rundir import write_run_dir
 
     sc, d = traj.scenario, traj.design
@@ -58,7 +73,11 @@ def write(traj: Trajectory, out: Path, figures: bool = True, title: str | None =
     summary = write_run_dir(out, sc, d, traj, extra_summary={"kind": "simulate", "seed": sc.seed,
                                                              **traj._faults_summary()})
     if figures:
-        from poscon.coordinator.viz.figures import write_figures
+        title = sc.name if title is None else title
+        if worker is not None:
+            worker.write(traj, out / "figures", title=title)
+        else:
+            from poscon.coordinator.viz.figures import write_figures
 
-        write_figures(traj, out / "figures", title=sc.name if title is None else title)
+            write_figures(traj, out / "figures", title=title)
     return Trajectory.of(traj, scenario=sc, design=d, run_dir=out, record=summary)

@@ -104,10 +104,14 @@ class Trajectory(_record.Trajectory):
         (README "Run records"). As written on disk when the run has a directory, else computed."""
         if self.record is not None:
             return dict(self.record)
+        return self._computed_summary()
+
+    def _computed_summary(self, planned_steps: int | None = None) -> dict[str, Any]:
+        """The summary of these arrays (``planned_steps``: the T asked for, if more were planned)."""
         from poscon.shared.record.summary import summarize
 
         P0 = self.design.P0 if self.design is not None else None
-        out = summarize(self, None if P0 is None else np.diag(P0))
+        out = summarize(self, None if P0 is None else np.diag(P0), planned_steps)
         if self.scenario is not None:
             out["scenario"] = self.scenario.name
         if self.design is not None:

@@ -38,10 +38,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     with named_as(FLAGS):
         sc = poscon.load(args.scenario)
-        if not args.no_figures:  # this process only writes the figures: matplotlib's help() is not needed
-            from poscon.coordinator.viz.figures import import_for_files
-
-            import_for_files()
         traj = poscon.simulate(sc, steps=args.steps, seed=args.seed, design=args.design, controller=args.controller,
                                faults=args.faults, faults_from=args.faults_from,
                                out=args.out or default_run_dir("simulate", sc.name), figures=not args.no_figures,

@@ -440,16 +440,16 @@ def save_figure(fig: "Figure", path: Path) -> None:
 
 
 def write_figures(traj: Trajectory, out_dir: str | Path, title: str = "", focus: int | None = None,
-                  names: tuple[str, ...] = NAMES) -> list[Path]:
+                  names: tuple[str, ...] = NAMES, canvas: tuple["Figure", "Axes"] | None = None) -> list[Path]:
     """Write the figures ``names`` into ``out_dir`` (created) as ``<name>.png``; returns the paths.
 
     One figure is drawn, saved and cleared for the next (``_clear``, ``_scale``): an axes, its tick
-    objects and its first drawing cost more than the lines drawn into it."""
+    objects and its first drawing cost more than the lines drawn into it. ``canvas``: a figure from
+    :func:`blank_figure` to draw into (made ready beforehand, ``figure_worker``), else a new one."""
     _check_names(names)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     draw = _drawers(traj, title, _focus(traj, focus))
-    canvas: tuple["Figure", "Axes"] | None = None
     paths: list[Path] = []
     for name in names:
         if canvas is None:
