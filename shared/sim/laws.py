@@ -154,8 +154,9 @@ def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, m
                      on_w: Callable[[np.ndarray], None] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One step k -> k+1 of G followers: (x, eta, w) at k+1 from the state at k, what it emitted
-    (``follower_emit``) and the consensus term w_v(k) (``consensus_term``). The simulator calls it
-    per group of followers, an agent process with G = 1: the same composition, so the same bits.
+    (``follower_emit``) and the consensus term w_v(k) (``consensus_term``). An agent process calls
+    it with G = 1; the simulator calls its two laws itself, the observer for all N followers at
+    once and the plant per group of equal shapes: each row is computed alike, so the same bits.
 
     w(k+1) is computed first and handed to ``on_w`` (an agent sends it to its neighbours before it
     updates its plant: the two computations are independent, so the order changes no bit)."""

@@ -108,12 +108,13 @@ class Stepper:
         held = () if self.faults is None else self.faults.absent(k)
         if held:
             x_prev, eta_prev, w_prev = list(self.x), list(self.eta), self.w
-        w_next = np.empty_like(self.w)
+        # the agents' step (laws.follower_advance) in its two laws: the distributed observer for
+        # every follower at once (each w_i has the leader's size), the plant one group of equal
+        # shapes at a time; matvec computes each row alike whatever the batch, so the same bits
+        w_next = laws.distributed_observer_step(self.A0, self.mu, self.w, wv)
         for gi, g in enumerate(self.groups):
-            # the agents' step (laws.follower_advance), one group of equal shapes at a time
-            self.x[gi], self.eta[gi], w_next[g.rows] = laws.follower_advance(
-                g.fb, self.output_feedback, self.A0, self.mu, self.x[gi], self.eta[gi], self.w[g.rows],
-                laws.StepOut(self.y[gi], self.u[gi]), wv[g.rows])
+            self.x[gi], self.eta[gi] = laws.plant_step(g.fb, self.output_feedback, self.x[gi], self.eta[gi],
+                                                      self.u[gi], self.y[gi])
         self.w = w_next
         self.x0 = laws.leader_step(self.A0, self.x0)
         for gi, j, r in held:  # absent: the step just taken is undone for them (copies, same bits)
