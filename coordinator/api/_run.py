@@ -28,8 +28,6 @@ def open_run(run_dir: "str | Path") -> Trajectory:
 
     d = Path(run_dir)
     sc, design, rec = read_run_dir(d)
-    if sc.controller != rec.controller:  # the record is what ran
-        sc = sc.with_changes(controller=rec.controller)
     try:
         record = json.loads((d / "summary.json").read_text(encoding="utf-8"))
     except FileNotFoundError:

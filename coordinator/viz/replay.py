@@ -144,8 +144,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     run_dir: Path = args.run_dir
     sc, design, traj = read_run_dir(run_dir)
-    if sc.controller != traj.controller:
-        sc = sc.with_changes(controller=traj.controller)
     opts = options_from_args(args, run_dir, save_name="replay.rrd", default_modes=("connect",))
     if not opts.enabled:
         print("poscon replay: --rerun off: nothing to do", file=sys.stderr)

@@ -100,11 +100,16 @@ def finish_run_dir(out_dir: str | Path, sc: Scenario, design: Design, writer: St
 
 
 def read_run_dir(run_dir: str | Path) -> tuple[Scenario, Design, Trajectory]:
+    """(scenario as run, design, trajectory) of a run directory, complete or partial; the
+    scenario's controller is the record's."""
     d = Path(run_dir)
     if not d.is_dir():
         raise ScenarioError(str(d), "no such run directory")
     sc = load_scenario(d / "scenario.toml")
-    return sc, read_design(d / "design.json", sc), load_trajectory(d)
+    design, traj = read_design(d / "design.json", sc), load_trajectory(d)
+    if sc.controller != traj.controller:  # the record is what ran
+        sc = sc.with_changes(controller=traj.controller)
+    return sc, design, traj
 
 
 def faults_from_run_dir(run_dir: str | Path, sc: Scenario, sigma: np.ndarray) -> FaultRealization:

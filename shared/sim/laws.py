@@ -96,15 +96,12 @@ def leader_step(A0: np.ndarray, x0: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class FollowerBatch:
-    """Model and gains of G followers with equal (n, m, q), stacked on axis 0."""
+    """Model and gains of G followers with equal (n, m, q), stacked on axis 0: the block matrices
+    the laws multiply by (F = A - K3 C, K3 = 0 under state feedback) and A, B, C themselves."""
 
     A: np.ndarray   # (G, n, n)
     B: np.ndarray   # (G, n, m)
     C: np.ndarray   # (G, q, n)
-    K1: np.ndarray  # (G, m, n)
-    K2: np.ndarray  # (G, m, n0)
-    K3: np.ndarray  # (G, n, q); zeros under state feedback
-    F: np.ndarray   # (G, n, n) = A - K3 C
     YU_SF: np.ndarray  # (G, q + m, n + n0) = [[C 0], [K1 K2]]: [y; u] from [x; w]
     YU_OF: np.ndarray  # (G, q + m, 2n + n0) = [[C 0 0], [0 K1 K2]]: [y; u] from [x; eta; w]
     AB: np.ndarray    # (G, n, n + m) = [A B]: x(k+1) from [x; u]
@@ -119,7 +116,7 @@ class FollowerBatch:
         cat = lambda *ms: np.ascontiguousarray(np.concatenate(ms, axis=-1))  # noqa: E731
         G, q, n = C.shape
         zC, zK = np.zeros((G, q, K2.shape[2])), np.zeros((G, K1.shape[1], n))
-        return FollowerBatch(A=A, B=B, C=C, K1=K1, K2=K2, K3=K3, F=F,
+        return FollowerBatch(A=A, B=B, C=C,
                              YU_SF=np.concatenate((cat(C, zC), cat(K1, K2)), axis=1),
                              YU_OF=np.concatenate((cat(C, np.zeros((G, q, n)), zC), cat(zK, K1, K2)), axis=1),
                              AB=cat(A, B),
