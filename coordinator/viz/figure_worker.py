@@ -20,6 +20,7 @@ import, read or draw), the figures it did not draw are drawn in this process by
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import signal
@@ -40,6 +41,9 @@ SHARES = (NAMES[:3], NAMES[3:])
 """What each of the worker's two processes draws: the log-scale figure (observer_error) leads the
 first half, so that each canvas keeps one kind of y axis as long as it can; the halves take about
 as long each."""
+WORKER_TIMEOUT = 300.0
+"""Seconds the worker may take to draw (a few tenths here; a machine loaded many times over takes
+longer): past it, it is killed and the figures are drawn here."""
 _ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -78,13 +82,13 @@ class FigureWorker:
         done: list[str] = []
         if proc is not None:
             try:
-                request = pickle.dumps({"traj": traj, "out": str(out), "title": title, "focus": focus},
+                request = pickle.dumps({"traj": _record_only(traj), "out": str(out), "title": title, "focus": focus},
                                        protocol=pickle.HIGHEST_PROTOCOL)
-                answer, _ = proc.communicate(request)
+                answer, _ = proc.communicate(request, timeout=WORKER_TIMEOUT)
                 reply = pickle.loads(answer) if proc.returncode == 0 and answer else None
                 if isinstance(reply, dict) and isinstance(reply.get("names"), list):
                     done = [n for n in reply["names"] if n in NAMES]
-            except (OSError, ValueError, EOFError, pickle.UnpicklingError):
+            except (OSError, ValueError, EOFError, pickle.UnpicklingError, subprocess.TimeoutExpired):
                 pass  # drawn here below
             finally:
                 _end(proc)
@@ -98,6 +102,14 @@ class FigureWorker:
         proc, self._proc = self._proc, None
         if proc is not None:
             _end(proc)
+
+
+def _record_only(traj: "Trajectory") -> "Trajectory":
+    """The record's arrays alone (a subclass's context, scenario and design, would have the worker
+    import their modules before it could draw)."""
+    from poscon.shared.record.trajectory import Trajectory
+
+    return Trajectory(**{f.name: getattr(traj, f.name) for f in dataclasses.fields(Trajectory)})
 
 
 def _end(proc: subprocess.Popen) -> None:
