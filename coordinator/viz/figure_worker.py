@@ -48,7 +48,10 @@ _ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THR
 
 
 def worth_a_worker() -> bool:
-    """A second core to draw on (on one core the worker's start-up only adds to the wait)."""
+    """A second core to draw on (on one core the worker's start-up only adds to the wait), and
+    POSIX processes (fork, sessions)."""
+    if not hasattr(os, "fork"):
+        return False
     try:
         return len(os.sched_getaffinity(0)) >= 2
     except AttributeError:  # not Linux
