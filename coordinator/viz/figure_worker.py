@@ -8,7 +8,7 @@ both ends are this program); the worker forks once, each of the two processes dr
 the figures on its own canvas, on the two cores, and the worker answers with the names drawn.
 
 One worker that forks, not two started: two imports running beside the loop on a 2-core machine
-slow the loop by as much as they save (measured: no faster). The fork comes after the imports and
+slow the loop by as much as they save. The fork comes after the imports and
 before any drawing, in a process with one thread: the worker runs with BLAS limited to one thread.
 
 The worker never outlives the command: it runs in a session of its own (Ctrl-C at the terminal
