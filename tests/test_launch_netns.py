@@ -301,8 +301,11 @@ def test_a_three_second_cut_mid_run_stops_it_naming_the_unreachable_agents(hosts
 
 @pytest.mark.skipif(IPTABLES is not None, reason=f"cannot drop packets here: {IPTABLES}")
 def test_five_percent_packet_loss_on_one_host_slows_the_run_but_it_stays_exact(hosts, tmp_path):
-    # TCP retransmits what iptables drops; the deadline is long enough for its retransmission timeouts
-    path, run_id, out = placement(hosts, tmp_path, "paper-repaired", deadline=SLACK_DEADLINE)
+    # TCP retransmits what iptables drops; the deadline is long enough for its retransmission
+    # timeouts, and so is the lease: a keep-alive retransmitted with backoff can come 2 s late
+    # (seen once in 8 runs on a loaded machine: a follower's token deleted at the 2 s default)
+    path, run_id, out = placement(hosts, tmp_path, "paper-repaired", deadline=SLACK_DEADLINE,
+                                  run='zenoh_set = ["transport/link/tx/lease=10000"]')
     c = hosts.names[2]
     hosts.loss(c, 5)
     try:

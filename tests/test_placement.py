@@ -6,6 +6,8 @@ fail on purpose.
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import textwrap
 from pathlib import Path
@@ -15,7 +17,8 @@ import pytest
 from poscon.coordinator.cli import main as cli
 from poscon.coordinator.launch.placement import assign, parse_placement
 from poscon.shared.errors import ScenarioError
-from tests.test_runtime import run_processes
+from poscon.shared.model.load import load_scenario
+from tests.test_runtime import assert_exact, run_processes, summary, wait_gone
 
 RUN_ID = "placement-test"
 
@@ -162,7 +165,8 @@ def test_a_python_without_poscon_is_named(tmp_path, capsys):
      ("hosts.here", "unknown field 'port'")),
     ({"[topology]": '[topology]\nmode = "star"'}, ("topology: mode", "'star'")),
     ({"[topology]": '[topology]\nrouter = "clock"'}, ("topology", "apply to mode = \"router\" only")),
-    ({"[topology]\nport = ": "[topology]\nport = 0\n# "}, ("topology: port", "1..65535")),
+    ({"[topology]\nport = ": "[topology]\nport = -1\n# "}, ("topology: port", "0..65535")),
+    ({"[topology]\nport = ": "[topology]\nport = 65536\n# "}, ("topology: port", "0..65535")),
     ({"steps = 10": "steps = 0"}, ("steps: --steps", ">= 1")),
     ({"steps = 10": 'steps = "ten"'}, ("steps", "must be int")),
     ({"[topology]": "[run]\ndeadline = -1.0\n[topology]"}, ("run: deadline", "(0, 3600]")),
@@ -230,3 +234,27 @@ def test_an_ipv6_address_gets_brackets_in_its_endpoint():
 def test_the_parser_raises_scenario_errors_only():
     with pytest.raises(ScenarioError, match="p.toml: hosts"):
         parse_placement('scenario = "paper"\n[agents]\nclock = "a"', "p.toml", Path("."))
+
+
+# -- a run on this machine -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("topology", ['mode = "mesh"', 'mode = "router"\nrouter = "process"\nrouter_host = "also"'])
+def test_port_zero_runs_on_the_port_the_clock_or_the_router_bound(tmp_path, capsys, topology):
+    """Port 0: the clock (mesh) or the router process listens on a free port and reports it; the
+    launcher connects everyone there. The run equals the simulator's."""
+    path = tmp_path / "placement.toml"
+    path.write_text(textwrap.dedent(good(**{"[topology]\nport = ": f"[topology]\n{topology}\nport = 0\n# "})))
+    try:
+        rc = cli(["launch", str(path), "--rerun", "off"])
+    finally:
+        left = wait_gone(RUN_ID, 10)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert left == [], f"processes left behind: {left}"
+    assert "port 0," in cap.out.splitlines()[0]
+    out = tmp_path / "out"
+    assert summary(out)["status"] == "ok" and summary(out)["runtime"]["last_complete_step"] == 10
+    assert_exact(out, load_scenario("paper"))

@@ -30,7 +30,7 @@ from typing import IO
 
 from poscon.coordinator.launch import hosts as hostops
 from poscon.coordinator.launch.placement import Host, Placement, assign
-from poscon.coordinator.runtime.launcher import LISTEN_TIMEOUT, Launch, RunPlan, new_run_id
+from poscon.coordinator.runtime.launcher import Launch, RunPlan, new_run_id
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED
 from poscon.shared.errors import RunError, ScenarioError
 from poscon.shared.transport.options import RuntimeOptions
@@ -181,11 +181,18 @@ class PlacedLaunch(Launch):
             self.started_remote.add(host.name)
         return super()._spawn(name, [], stdout)
 
-    def _await_listening(self, name: str, endpoint: str) -> None:
+    def _await_listening(self, name: str, endpoint: str, listens: bool = True) -> str:
+        """The endpoint process ``name`` listens on (``endpoint``, a port 0 resolved to the one it
+        reports) once it says so; ``listens=False``: a client (the clock behind a router process),
+        whose line says nothing of an endpoint."""
         p = self.procs[name]
-        line = self._read_line(p, LISTEN_TIMEOUT)
-        if line is not None and line.startswith("listening"):
-            return
+        line = self._listening_line(p)
+        if line is not None:
+            bound = bound_endpoint(endpoint, line.split()[1:]) if listens else endpoint
+            if bound is None:
+                raise RunError(f"the {name} on host {self.where[name]!r} did not report the port it bound for "
+                               f"{endpoint} (it listens on {' '.join(line.split()[1:]) or '-'})", agent=name, step=-1)
+            return bound
         if self.stop_signal is not None:
             raise KeyboardInterrupt
         try:
@@ -204,7 +211,7 @@ class PlacedLaunch(Launch):
             endpoint = self.pl.hosts[top.router_host].endpoint(top.port)
             router = dataclasses.replace(pl.runtime, listen=(endpoint,), mode="router")
             self._spawn("router", router.argv(), stdout=subprocess.PIPE)
-            self._await_listening("router", endpoint)
+            endpoint = self._await_listening("router", endpoint)
             network = {"connect": (endpoint,), "mode": "client"}
         else:
             endpoint = clock_host.endpoint(top.port)
@@ -214,8 +221,7 @@ class PlacedLaunch(Launch):
                               self.path_on(clock_host, "design"), "--out", self.out_on(clock_host), "--progress",
                               *pl.pacing.argv(), *faults, *self._common(**network), *pl.rerun_argv],
                     stdout=subprocess.PIPE)
-        self._await_listening("clock", endpoint)
-        return endpoint
+        return self._await_listening("clock", endpoint, listens="router" not in self.where)
 
     def _net(self, name: str) -> list[str]:
         """The network flags of agent ``name`` (``leader``, ``follower I``, or launcher.py's
@@ -306,6 +312,20 @@ class PlacedLaunch(Launch):
         host = self.pl.hosts[self.where["clock"]]
         if host.remote:
             hostops.gather(host, self.out_on(host), self.plan.out)
+
+
+def bound_endpoint(endpoint: str, locators: list[str]) -> str | None:
+    """``endpoint`` with a port 0 replaced by the port of the first of ``locators`` (what the
+    process reported: ``listening ...``) of the same protocol; None if there is none. Any other
+    endpoint is what the process was told (the address may be a name the locators resolve)."""
+    if not endpoint.endswith(":0"):
+        return endpoint
+    proto = endpoint.split("/", 1)[0] + "/"
+    for loc in locators:
+        port = loc.rsplit(":", 1)[-1]
+        if loc.startswith(proto) and port.isdigit() and int(port) > 0:
+            return endpoint[:-1] + port
+    return None
 
 
 def finish(launch: PlacedLaunch, rc: int) -> int:

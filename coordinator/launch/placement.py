@@ -66,7 +66,8 @@ class Topology:
     router_host: str
     """The host of the router process (``router = "process"``); the clock's host otherwise."""
     port: int
-    """The TCP port the clock (mesh, ``router = "clock"``) or the router process listens on."""
+    """The TCP port the clock (mesh, ``router = "clock"``) or the router process listens on; 0: a
+    free one, reported by that process once it listens (``launch.bound_endpoint``)."""
 
 
 @dataclass(frozen=True)
@@ -184,9 +185,10 @@ def _topology(t: Any, hosts: dict[str, Host], clock: str, source: str) -> Topolo
         raise ScenarioError(_where(source, "topology", "router_host"), "applies to router = \"process\" only")
     router_host = _known(t.get("router_host", clock), hosts, source, "topology", "router_host")
     port = t.get("port", DEFAULT_PORT)
-    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
-        # 0 (any free port) needs the clock to report the port it bound: not yet (deploy/README.md)
-        raise ScenarioError(_where(source, "topology", "port"), f"must be a TCP port in 1..65535, found {port!r}")
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        # 0: a free port, which the clock (or the router process) reports once it listens
+        raise ScenarioError(_where(source, "topology", "port"), f"must be a TCP port in 0..65535 (0: any free "
+                            f"one), found {port!r}")
     return Topology(mode=mode, router=router, router_host=router_host, port=port)
 
 

@@ -3,7 +3,8 @@
     python -m poscon.coordinator.launch.router --listen tcp/10.0.0.1:7447 [runtime flags]
 
 One session in router mode (a Python session can route: field notes), ``listening ENDPOINTS`` on
-stdout once it listens, then routing until SIGINT or SIGTERM; the session is closed on the way out.
+stdout once it listens (as bound: port 0 resolved), then routing until SIGINT or SIGTERM; the
+session is closed on the way out. Its Zenoh threads: ``process.ROUTER_RUNTIME``.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     prepare_runtime_process(opts)
     stop = threading.Event()
     with SignalStop(stop):
-        with open_bus(opts):
-            print(f"listening {' '.join(opts.listen)}", flush=True)
+        with open_bus(opts, locators=True) as bus:
+            # where it really listens (a port 0 resolved): what the clock and the agents connect to
+            print(f"listening {' '.join(bus.locators() or opts.listen)}", flush=True)
             stop.wait()
     return EXIT_OK
 

@@ -183,6 +183,11 @@ class Clock:
 
     def start(self) -> None:
         rid = self.run_id
+        # every agent's expected digest now, on this thread, not in the Ready callbacks: a few ms
+        # each (the scenario's TOML is hashed), all in the roll call's last moments, on the
+        # transport's thread, which must keep the links alive within their lease
+        for a in self.agents:
+            self._expected_digest(a)
         self.grant_pub = self.bus.publisher(keys.grant(rid))
         self.end_pub = self.bus.publisher(keys.end(rid))
         self.bus.subscribe(keys.leader(rid), self._on_leader)

@@ -87,7 +87,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from poscon.shared.transport.zenoh_bus import open_bus
 
     opts = runtime_options(args)
-    prepare_runtime_process(opts)  # before zenoh and Rerun start threads: they inherit the policy
+    # before zenoh and Rerun start threads (they inherit the policy); the hub layout: every agent talks to
+    # the clock, whose callbacks must not hold up its keep-alives (process.runtime_layout)
+    prepare_runtime_process(opts, hub=True)
     sc = load_scenario(args.scenario)
     acl = None
     if opts.secure is not None:

@@ -194,12 +194,7 @@ class Launch:
             if self.pgid is not None:  # a previous attempt failed: start a fresh group
                 self.pgid = None
             clock = self._spawn("clock", argv, stdout=subprocess.PIPE)
-            end = time.monotonic() + LISTEN_TIMEOUT
-            line = self._read_line(clock, LISTEN_TIMEOUT)
-            while line is not None and not line.startswith("listening") and time.monotonic() < end:
-                print(line, file=sys.stderr)  # Zenoh's own log (a --secure clock's TLS refusals) is on stdout
-                line = self._read_line(clock, max(0.0, end - time.monotonic()))
-            if line is not None and line.startswith("listening"):
+            if self._listening_line(clock) is not None:
                 return ep
             clock.wait(timeout=5)
             if self.stop_signal is not None:
@@ -208,6 +203,17 @@ class Launch:
                 raise ScenarioError("poscon clock", "refused its arguments (see its message above)")
         raise RunError(f"the clock could not listen on a free loopback port ({PORT_ATTEMPTS} attempts)",
                        agent="clock", step=-1)
+
+    def _listening_line(self, p: subprocess.Popen) -> str | None:
+        """The ``listening ENDPOINTS`` line of process p, within LISTEN_TIMEOUT; None if it ended
+        or said nothing such. Other lines are passed on to stderr: Zenoh's own log (``RUST_LOG``,
+        a --secure clock's TLS refusals) is on stdout."""
+        end = time.monotonic() + LISTEN_TIMEOUT
+        line = self._read_line(p, LISTEN_TIMEOUT)
+        while line is not None and not line.startswith("listening") and time.monotonic() < end:
+            print(line, file=sys.stderr)
+            line = self._read_line(p, max(0.0, end - time.monotonic()))
+        return line if line is not None and line.startswith("listening") else None
 
     def _read_line(self, p: subprocess.Popen, timeout: float) -> str | None:
         sel = selectors.DefaultSelector()

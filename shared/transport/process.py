@@ -24,13 +24,35 @@ thread hand-off, and a step far fewer context switches, on a machine with fewer 
 processes."""
 
 
-def prepare_runtime_process(opts: "RuntimeOptions") -> None:
+ROUTER_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
+                  "rx: (worker_threads: 1), net: (handover: app))")
+"""ZENOH_RUNTIME for a process whose session routes (a router of its own, or the clock in router
+mode): ``ONE_THREAD_RUNTIME`` but the rx pool on a thread of its own. A router forwards each
+sample on the rx thread that received it, and a sample published with BLOCK congestion control
+(all of poscon's) waits there while the outgoing link's transmit queue is full. That queue is
+drained by the tx pool, woken by the IO driver of the app thread: were the waiting thread that
+app thread, nothing could drain it; Zenoh waits out ``wait_before_close`` (5 s), closes the link,
+and every liveliness token behind it is deleted. A slow reader fills a router's queue in a burst
+(the clock taking the record blocks of 100 followers through a router process on 2 cores:
+tests/test_launch_router.py). The tx pool on a thread of its own instead leaves the stall
+(measured with that test)."""
+
+
+def runtime_layout(opts: "RuntimeOptions", *, hub: bool = False) -> str:
+    """The ZENOH_RUNTIME a runtime program gets unless the user set one: ``ROUTER_RUNTIME`` for
+    a session in router mode or a ``hub`` (the clock, whatever its mode: every agent talks to
+    it, and its callbacks must not hold up its keep-alives past the link lease),
+    ``ONE_THREAD_RUNTIME`` otherwise."""
+    return ROUTER_RUNTIME if hub or opts.mode == "router" else ONE_THREAD_RUNTIME
+
+
+def prepare_runtime_process(opts: "RuntimeOptions", *, hub: bool = False) -> None:
     """First thing in a runtime program's ``main``, before zenoh or Rerun start threads, because
     both settings are inherited or read once: threads inherit the scheduling policy
     ``opts.sched``, and zenoh reads ``ZENOH_RUNTIME`` when its first session starts (set to
-    ``ONE_THREAD_RUNTIME`` unless the user set it: a value of theirs wins)."""
+    ``runtime_layout(opts, hub=hub)`` unless the user set it: a value of theirs wins)."""
     apply_sched(opts.sched)
-    os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
+    os.environ.setdefault("ZENOH_RUNTIME", runtime_layout(opts, hub=hub))
 
 
 def apply_sched(policy: str) -> bool:

@@ -3,9 +3,13 @@
 
     python tests/benchmarks/bench_scale.py                    # N = 100, T = 2000, 1 run
     python tests/benchmarks/bench_scale.py --ns 50,100 --reps 3 --helics
+    python tests/benchmarks/bench_scale.py --routers clock,process --reps 2   # interleaved
 
-Each run is ``poscon run SCENARIO --mode router --rerun off`` as a user would start it. Figures,
-against issue 13's targets:
+Each run is started as a user would start it, with ``--rerun off``: ``--routers clock`` (the
+default) is ``poscon run SCENARIO --mode router`` (the clock routes; ``--transport`` unix, the
+default, or tcp); ``process`` is ``poscon launch`` of a one-host placement with ``router =
+"process"`` (a router process of its own; a placement's links are TCP). With several, the
+repetitions are interleaved. Figures, against issue 13's targets:
 
 - step 0: seconds from spawning ``poscon run`` to the clock's first grant (target < 20 s);
 - steps/s: T / (first grant to last complete step), from ``summary.json`` (target >= 100);
@@ -51,11 +55,46 @@ def _progress(stream, state: dict) -> None:
             state.setdefault("err", []).append(line.rstrip())
 
 
-def one_run(scenario: str, steps: int, tmp: Path) -> dict:
+PLACEMENT = """scenario = "{scenario}"
+steps = {steps}
+out = "{out}"
+run_id = "{run_id}"
+[topology]
+mode = "router"
+router = "process"
+port = {port}
+[hosts.here]
+address = "127.0.0.1"
+[agents]
+clock = "here"
+leader = "here"
+spread = ["here"]
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_argv(router: str, scenario: str, steps: int, out: Path, run_id: str, transport: str) -> list[str]:
+    """The command line of one run with ``router`` (clock: ``poscon run``; process: ``poscon launch``)."""
+    cli = [sys.executable, "-m", "poscon.coordinator.cli"]
+    if router == "clock":
+        return cli + ["run", scenario, "--steps", str(steps), "--out", str(out), "--run-id", run_id, "--rerun", "off",
+                      "--mode", "router", "--transport", transport]
+    placement = out.parent / f"{run_id}.toml"
+    placement.write_text(PLACEMENT.format(scenario=scenario, steps=steps, out=out, run_id=run_id, port=_free_port()))
+    return cli + ["launch", str(placement), "--rerun", "off"]
+
+
+def one_run(scenario: str, steps: int, tmp: Path, router: str = "clock", transport: str = "unix") -> dict:
     run_id = "S" + uuid.uuid4().hex[:10]
     out = tmp / run_id
-    argv = [sys.executable, "-m", "poscon.coordinator.cli", "run", scenario, "--steps", str(steps), "--out", str(out),
-            "--run-id", run_id, "--rerun", "off", "--mode", "router"]
+    argv = run_argv(router, scenario, steps, out, run_id, transport)
     load = os.getloadavg()[0]
     t0 = time.time()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -97,20 +136,23 @@ def helics(n: int, steps: int) -> str:
     return "\n".join(lines) + f"  (load before: {load:.1f})" if lines else (cp.stdout[-500:] + cp.stderr[-500:])
 
 
-def report(n: int, steps: int, runs: list[dict]) -> None:
+def report(n: int, steps: int, runs: list[dict], router: str = "clock") -> None:
     ok = [r for r in runs if r["ok"]]
     if not ok:
-        print(f"N={n}: failed: {runs[-1].get('error')}", flush=True)
+        print(f"N={n} router {router}: failed: {runs[-1].get('error')}", flush=True)
         return
     med = statistics.median
     rate = [r["steps_per_s"] for r in ok]
     step0 = [r["step0_s"] for r in ok]
     pss_v = [r["pss_mb"] for r in ok if r["pss_mb"] is not None]
-    print(f"N={n:<3} router T={steps}  step 0 median {med(step0):.1f} s [{', '.join(f'{v:.1f}' for v in step0)}] "
+    print(f"N={n:<3} router {router} T={steps}  step 0 median {med(step0):.1f} s [{', '.join(f'{v:.1f}' for v in step0)}] "
           f"(target < {STEP0_TARGET_S:g})  steps/s median {med(rate):.0f} [{', '.join(f'{v:.0f}' for v in rate)}] "
           f"(target >= {RATE_TARGET:g})  follower PSS max "
           + (f"{max(pss_v):.1f} MB" if pss_v else "not sampled") + f" (target <= {PSS_TARGET_MB:g})"
           f"  load {', '.join(format(r['load'], '.1f') for r in ok)}  ok {len(ok)}/{len(runs)}", flush=True)
+    for r in runs:
+        if not r["ok"]:
+            print(f"  failed run: {r.get('error')}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ns", default="100", help="follower counts (default 100)")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--routers", default="clock", help="clock (poscon run --mode router), process (poscon "
+                    "launch, router = \"process\"), or both, comma-separated: interleaved (default clock)")
+    ap.add_argument("--transport", choices=("unix", "tcp"), default="unix", help="links of the clock-router runs")
     ap.add_argument("--helics", action="store_true", help="also run HELICS (tcp core) at the same N")
     ap.add_argument("--helics-steps", type=int, default=300)
     ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
@@ -128,9 +173,14 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(td)
         for n in (int(x) for x in a.ns.split(",")):
             scen = scenario_for(n, tmp)
-            runs = [one_run(scen, a.steps, tmp) for _ in range(a.reps)]
-            results += [dict(r, N=n, steps=a.steps) for r in runs]
-            report(n, a.steps, runs)
+            routers = a.routers.split(",")
+            runs: dict[str, list[dict]] = {r: [] for r in routers}
+            for _ in range(a.reps):
+                for r in routers:
+                    runs[r].append(one_run(scen, a.steps, tmp, r, a.transport))
+            for r in routers:
+                results += [dict(x, N=n, steps=a.steps, router=r) for x in runs[r]]
+                report(n, a.steps, runs[r], r)
             if a.helics:
                 print(helics(n, a.helics_steps), flush=True)
     if a.json:
