@@ -108,16 +108,11 @@ class Trajectory(_record.Trajectory):
 
     def _computed_summary(self, planned_steps: int | None = None) -> dict[str, Any]:
         """The summary of these arrays (``planned_steps``: the T asked for, if more were planned)."""
-        from poscon.shared.record.summary import summarize
+        from poscon.shared.record.summary import run_labels, summarize
 
         P0 = self.design.P0 if self.design is not None else None
         out = summarize(self, None if P0 is None else np.diag(P0), planned_steps)
-        if self.scenario is not None:
-            out["scenario"] = self.scenario.name
-        if self.design is not None:
-            out["gains"] = {str(f): g.source for f, g in sorted(self.design.followers.items())}
-            out["mu"] = self.design.mu
-        return {**out, **self._faults_summary()}
+        return {**out, **run_labels(self.scenario, self.design), **self._faults_summary()}
 
     def _faults_summary(self) -> dict[str, Any]:
         """``{"faults": ...}`` (``fault_checks.fault_summary``) for a run under faults, else empty."""

@@ -31,7 +31,7 @@ from poscon.shared.model.load import load_scenario
 from poscon.shared.model.scenario import Scenario
 from poscon.shared.record.rows import Shapes
 from poscon.shared.record.stream import StreamWriter, stream_path, write_npz
-from poscon.shared.record.summary import summarize, summarize_pieces
+from poscon.shared.record.summary import run_labels, summarize, summarize_pieces
 from poscon.shared.record.trajectory import Trajectory, load_fault_record, load_trajectory, save_trajectory
 
 
@@ -54,9 +54,7 @@ def _P0(design: Design, P0: np.ndarray | None) -> np.ndarray | None:
 
 def _write_summary(out: Path, sc: Scenario, design: Design, summary: dict[str, Any],
                    extra: dict[str, Any] | None) -> dict[str, Any]:
-    summary["scenario"] = sc.name
-    summary["gains"] = {str(f): g.source for f, g in sorted(design.followers.items())}
-    summary["mu"] = design.mu
+    summary.update(run_labels(sc, design))
     if extra:
         summary.update(extra)
     atomic.write_json(out / "summary.json", summary)

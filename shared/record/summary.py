@@ -9,13 +9,17 @@ record does not import the theory); ``format_summary`` shows it in two lines.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
 from poscon.shared.record import derived
 from poscon.shared.record.derived import POSITIVITY_TOL
 from poscon.shared.record.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from poscon.shared.model.gains import Design
+    from poscon.shared.model.scenario import Scenario
 
 CONVERGENCE_RTOL = 1e-6
 """Converged: max_i |e_i(T)| <= CONVERGENCE_RTOL * max(1, max_k |y0(k)|): relative to the leader's
@@ -46,6 +50,18 @@ def summarize(traj: Trajectory, P0: np.ndarray | None = None, planned_steps: int
     ``planned_steps``: the T the run was asked for. A shorter (partial) record is marked
     ``"complete": false`` and never reports ``converged``: convergence is judged at T only."""
     return summarize_pieces(lambda: iter((traj,)), P0, planned_steps)
+
+
+def run_labels(sc: "Scenario | None", design: "Design | None") -> dict[str, Any]:
+    """What a summary says of the run beside its numbers: the scenario's name, each follower's
+    gain source and mu (those known)."""
+    out: dict[str, Any] = {}
+    if sc is not None:
+        out["scenario"] = sc.name
+    if design is not None:
+        out["gains"] = {str(f): g.source for f, g in sorted(design.followers.items())}
+        out["mu"] = design.mu
+    return out
 
 
 def summarize_pieces(pieces: Callable[[], Iterable[Trajectory]], P0: np.ndarray | None = None,
