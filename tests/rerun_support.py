@@ -229,14 +229,21 @@ def edge_rows(rec: dict, entity: str = "/graph") -> dict[int, set[tuple[str, str
             for s, v in rec[entity]["GraphEdges:edges"]}
 
 
-def overlay_rows(rec: dict) -> dict[int, tuple[set[tuple[str, str]], set[str]]]:
-    """graph/dropped by step: (the arcs marked unused, from their marks' node ids "j→i", the
-    followers marked absent)."""
+def node_rows(rec: dict) -> dict[int, tuple[set[str], set[tuple[str, str]], set[str]]]:
+    """The graph's nodes by step: (the agents' node ids, the arcs marked unused, from their
+    marks' node ids "j→i", the followers marked absent, from their labels "i absent")."""
+    labels = dict(rec["/graph"]["GraphNodes:labels"])
     out = {}
-    for s, ids in rec["/graph/dropped"]["GraphNodes:node_ids"]:
+    for s, ids in rec["/graph"]["GraphNodes:node_ids"]:
         arcs = {tuple(n.split("→")) for n in ids if "→" in n}
-        out[s] = (arcs, {n for n in ids if "→" not in n})
+        gone = {lab.split()[0] for lab in labels[s] if lab.endswith(" absent")}
+        out[s] = ({n for n in ids if "→" not in n}, arcs, gone)
     return out
+
+
+def overlay_rows(rec: dict) -> dict[int, tuple[set[tuple[str, str]], set[str]]]:
+    """What the graph marks by step: (the arcs marked unused, the followers marked absent)."""
+    return {s: (arcs, gone) for s, (_, arcs, gone) in node_rows(rec).items()}
 
 
 def expected_graph(sc: Scenario, traj: Trajectory) -> dict[int, tuple[set, set, set]]:
@@ -261,21 +268,18 @@ def expected_graph(sc: Scenario, traj: Trajectory) -> dict[int, tuple[set, set, 
 
 
 def assert_graph(rec: dict, sc: Scenario, traj: Trajectory) -> None:
-    """Graph rows exactly where sigma or the effective graph changes, holding the arcs in use;
-    under faults, graph/dropped at each of them from the first unused link on: a mark per unused
-    arc (those of absent followers aside) and the absent followers."""
+    """Graph rows exactly where sigma or the effective graph changes, holding the arcs in use and
+    the nodes: every agent, a mark per unused arc (those of absent followers aside) and the
+    absent followers, nothing marked where nothing is unused."""
     want = expected_graph(sc, traj)
     assert [s for s, _ in rec["/graph"]["GraphEdges:edges"]] == list(want)
     for s, got in edge_rows(rec).items():
         assert got == want[s][0], f"step {s}"
-    faulty = [s for s, (_, marked, gone) in want.items() if marked or gone]
-    if not faulty:
-        assert "/graph/dropped" not in rec
-        return
-    overlay = overlay_rows(rec)
-    assert list(overlay) == [s for s in want if s >= faulty[0]]
-    for s, (arcs, gone) in overlay.items():
-        assert (arcs, gone) == want[s][1:], f"graph/dropped at step {s}"
+    nodes = node_rows(rec)
+    assert list(nodes) == list(want)
+    agents = {"0", *map(str, sc.ids)}
+    for s, (ids, arcs, gone) in nodes.items():
+        assert ids == agents and (arcs, gone) == want[s][1:], f"graph nodes at step {s}"
 
 
 def assert_live_and_saved_match(live: dict, out: Path, sc: Scenario, traj: Trajectory) -> None:

@@ -111,7 +111,7 @@ def event_lines(rec: dict) -> list[tuple[int, str, str]]:
 @pytest.mark.parametrize("block, batch", [(2048, 1), (7, 3), (1, 1), (50, 64)])
 def test_graph_rows_follow_the_effective_graph(run, tmp_path, block, batch):
     """Graph rows exactly where sigma or the effective graph changes, holding the arcs in use,
-    graph/dropped marking the unused arcs and the absent followers; every value as recorded,
+    their nodes marking the unused arcs and the absent followers; every value as recorded,
     none at an absent follower's steps: however the steps are cut into calls and blocks."""
     sc, design, traj = run
     rec = recorded(sc, design, traj, tmp_path / "run.rrd", batch=batch, block_steps=block, max_pending=1000)
@@ -393,4 +393,4 @@ def test_faults_stream_live_as_saved(run, tmp_path):
     assert live.keys() == saved.keys()
     for ent in saved:
         assert live[ent] == saved[ent], ent
-    assert {c.entity_path for c in chunks_of(tmp_path / "run.rrd") if c.is_static} >= {"/graph/dropped"}
+    assert {c.entity_path for c in chunks_of(tmp_path / "run.rrd") if c.is_static} >= {"/graph"}

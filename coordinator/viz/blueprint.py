@@ -13,9 +13,9 @@ Entity paths mirror the system (timeline ``step``, one row per step k = 0..T)::
     followers/<i>/negative         the most negative entry of x_i, w_i or eta_i, only at steps with one
     followers/<i>/u                u_i(k), k < T
     followers/<i>/eta              eta_i(k) (output feedback only)
-    graph                          GraphNodes (static) + GraphEdges of G_sigma(k), logged when it changes
-    graph/dropped                  GraphNodes over the graph: a red ✕ beside each arc of G_sigma(k) not
-                                   used at step k (node id "j→i"), and "i absent" over an absent follower
+    graph                          GraphEdges of G_sigma(k) and its GraphNodes, logged when either
+                                   changes: the agents (an absent follower grey, "i absent") and a red
+                                   ✕ beside each arc of G_sigma(k) not used at step k (node id "j→i")
     events                         TextLog: graph switches, negative entries, fault events
     run/info                       static TextDocument: scenario, N, mu, controller, check results
 
@@ -47,9 +47,9 @@ LEADER_COLOR = (255, 190, 40)
 """Amber: readable on the dark and the light theme."""
 NEGATIVE_COLOR = (214, 39, 40)
 DROPPED_COLOR = (214, 39, 40)
-"""The ✕ beside an unused arc in ``graph/dropped``."""
+"""The ✕ beside an unused arc."""
 ABSENT_COLOR = (90, 90, 90)
-"""Grey disc over an absent (crashed) follower's node in ``graph/dropped``."""
+"""An absent (crashed) follower's node."""
 
 
 def follower_color(index: int) -> tuple[int, int, int]:
@@ -82,7 +82,6 @@ class EntityPaths:
     y0: str
     followers: dict[int, FollowerPaths]
     graph: str
-    dropped: str
     events: str
     info: str
     focus: int
@@ -98,7 +97,7 @@ class EntityPaths:
 
         return EntityPaths(
             x0="leader/x0", y0="leader/y0", followers={i: fp(i) for i in ids},
-            graph="graph", dropped="graph/dropped", events="events", info="run/info",
+            graph="graph", events="events", info="run/info",
             focus=2 if 2 in ids else ids[0],
         )
 
@@ -117,7 +116,7 @@ def node_positions(ids: tuple[int, ...], radius: float = 120.0) -> dict[str, tup
 
 def marker_position(pos: dict[str, tuple[float, float]], src: str, dst: str,
                     offset: float = 14.0) -> tuple[float, float]:
-    """Where ``graph/dropped`` marks the unused arc src -> dst: beside the middle of the line
+    """Where the ✕ of the unused arc src -> dst goes: beside the middle of the line
     between the two nodes, on the right of the direction of travel, so that an arc and its
     reverse get a mark each and neither covers a live arrow drawn straight between them."""
     (x0, y0), (x1, y1) = pos[src], pos[dst]
@@ -127,7 +126,7 @@ def marker_position(pos: dict[str, tuple[float, float]], src: str, dst: str,
 
 
 def dropped_id(src: int, dst: int) -> str:
-    """Node id of the mark of the unused arc src -> dst in ``graph/dropped``: "2→3"."""
+    """Node id of the ✕ of the unused arc src -> dst: "2→3"."""
     return f"{src}→{dst}"
 
 

@@ -8,10 +8,11 @@ per entity, all of a block sent with one ``rr.send_chunks``:
 - per step: x0, y0 = C0 x0, and per follower x, w, y, e = y - y0, ||x0 - w||, min_j x_j
   (``record.derived``: the numbers the run summary and the figures show), u and eta;
 - at steps with an entry of x, w or eta below -POSITIVITY_TOL: a marker and an event line;
-- the graph (the arcs of ``scenario.graphs[sigma]`` plus the leader arcs 0 -> i) at step 0 and
-  at every step where sigma or the set of unused links changes (one row per step, however many
-  links changed), the unused arcs in ``graph/dropped`` (``faults.py``: the block's fault record,
-  ``mark_link``), fault events in ``events``, and no rows of an absent follower.
+- the graph (the arcs of ``scenario.graphs[sigma]`` plus the leader arcs 0 -> i, and the nodes)
+  at step 0 and at every step where sigma, the set of unused links or the absent followers change
+  (one row per step, however many links changed): arcs not used left out and marked by a ✕ node
+  beside them, absent followers' nodes grey (``faults.py``: the block's fault record,
+  ``mark_link``); fault events in ``events``, and no rows of an absent follower.
 
 Importing this module imports numpy only; rerun is imported when a block is sent.
 """
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
 __all__ = ["NO_GRAPH", "LINK_STATES", "Block", "RunView", "Encoder", "scalar_column", "negative_text"]
 
 LINK_STATES = ("ok", "dropped")
+NODE_RADIUS, MARK_RADIUS = 10.0, 4.0
+"""Of an agent's node, and of the ✕ beside an unused arc."""
 MAX_EVENT_LINES = 1000
 """Negative-entry text lines per output; beyond this only the markers continue."""
 MAX_NEGATIVE_SHOWN = 4
@@ -128,12 +131,16 @@ class Encoder:
         pos = node_positions(view.sc.ids)
         self._mark_ids = np.array([dropped_id(j, i) for j, i in ix.links], dtype=object)
         self._mark_xy = np.array([marker_position(pos, str(j), str(i)) for j, i in ix.links]).reshape(-1, 2)
-        self._node_xy = np.array([pos[str(i)] for i in ix.ids]).reshape(-1, 2)
+        ids = [LEADER] + [str(i) for i in ix.ids]
+        self._nodes = (np.array(ids, dtype=object), np.array(["leader"] + ids[1:], dtype=object),
+                       np.array([pos[n] for n in ids]).reshape(-1, 2),
+                       np.array([LEADER_COLOR] + [follower_color(j) for j in range(len(ix.ids))]).reshape(-1, 3))
+        """(ids, labels, positions, colors) of the leader's and the followers' nodes (followers in
+        ``ix.ids`` order, after the leader)."""
         self._sigma_last: int | None = None
         """sigma of the last step received (for change detection across blocks)."""
         self._shown: tuple[int, np.ndarray, np.ndarray] | None = None
         """(sigma, unused arcs, absent followers) of the graph row last drawn."""
-        self._had_dropped = False
         self._negative_lines = 0
 
     def restart(self) -> None:
@@ -171,14 +178,10 @@ class Encoder:
             rec.log(fp.u, rr.SeriesLines(names=[f"u{i}[{a + 1}]" for a in range(f.m)]), static=True)
             if sc.controller == "output":
                 rec.log(fp.eta, rr.SeriesLines(names=[f"η{i}[{a + 1}]" for a in range(f.n)]), static=True)
-        ids = [LEADER] + [str(i) for i in sc.ids]
-        pos = node_positions(sc.ids)
-        rec.log(p.graph, rr.GraphNodes(
-            node_ids=ids, labels=["leader"] + [str(i) for i in sc.ids],
-            colors=[LEADER_COLOR] + [follower_color(j) for j in range(sc.N)],
-            positions=[pos[n] for n in ids], radii=[10.0] * len(ids)), static=True)
+        # the nodes go with every graph row (``_graph_rows``), marks included: one entity, since
+        # the graph view draws each entity as a graph of its own, in a box of its own
+        rec.log(p.graph, rr.GraphNodes.from_fields(show_labels=True), static=True)
         rec.log(p.graph, rr.GraphEdges.from_fields(graph_type="directed"), static=True)
-        rec.log(p.dropped, rr.GraphNodes.from_fields(show_labels=True), static=True)
 
     def send_block(self, rec: Any, b: Block) -> None:
         """Every entity of one block, in one ``rr.send_chunks`` call."""
@@ -288,30 +291,37 @@ class Encoder:
         ix, paths = self._faults.index, self.view.paths
         live = ix.in_use[p] & ~unused
         _, u = np.nonzero(live)
+        marked = unused & ~ix.touching(absent)
         chunks.append(Chunk.from_columns(paths.graph, [rr.TimeColumn(TIMELINE, sequence=steps)],
-                                         [edge_column(ix.first[u], ix.second[u], live.sum(1))]))
-        # graph/dropped: a red ✕ beside each unused arc and a grey "i absent" over an absent
-        # follower (whose arcs need no mark), drawn over the graph; from the first row with
-        # anything unused on, every graph row gets its overlay row (empty or not), so that the
-        # overlay clears when the links return
-        faulty = unused.any(1) | absent.any(1)
-        start = 0 if self._had_dropped else (int(np.argmax(faulty)) if faulty.any() else len(steps))
-        if start == len(steps):
-            return
-        self._had_dropped = True
-        marked = unused[start:] & ~ix.touching(absent[start:])
-        mr, mu = np.nonzero(marked)
-        ar, ai = np.nonzero(absent[start:])
-        order = np.argsort(np.concatenate([mr, ar]), kind="stable")  # by row: marks, then absent followers
-        ids = np.concatenate([self._mark_ids[mu], np.array([str(ix.ids[i]) for i in ai], dtype=object)])[order]
-        labels = np.concatenate([np.full(len(mu), "✕", dtype=object),
-                                 np.array([f"{ix.ids[i]} absent" for i in ai], dtype=object)])[order]
-        xy = np.concatenate([self._mark_xy[mu], self._node_xy[ai]])[order]
-        colors = np.array([DROPPED_COLOR] * len(mu) + [ABSENT_COLOR] * len(ai)).reshape(-1, 3)[order]
-        radii = np.array([4.0] * len(mu) + [5.0] * len(ai))[order]
-        lengths = marked.sum(1) + absent[start:].sum(1)
-        chunks.append(Chunk.from_columns(paths.dropped, [rr.TimeColumn(TIMELINE, sequence=steps[start:])],
-                                         node_columns(ids, labels, xy, colors, radii, lengths)))
+                                         [edge_column(ix.first[u], ix.second[u], live.sum(1)),
+                                          *node_columns(*self._node_rows(marked, absent))]))
+
+    def _node_rows(self, marked: np.ndarray, absent: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The node rows of graph rows with ``marked`` (R, U) arcs unused and ``absent`` (R, N)
+        followers: the leader and every follower (an absent one grey, "i absent"), then a red ✕
+        beside each unused arc (node id "j→i"), as ``node_columns`` takes them."""
+        ids, labels, xy, colors = self._nodes
+        R, B = len(marked), len(ids)
+        row_labels, row_colors = np.tile(labels, (R, 1)), np.tile(colors[None], (R, 1, 1))
+        ar, ai = np.nonzero(absent)
+        row_labels[ar, ai + 1] = [f"{ids[i + 1]} absent" for i in ai.tolist()]
+        row_colors[ar, ai + 1] = ABSENT_COLOR
+        mr, mu = np.nonzero(marked)  # sorted by row
+        n_marks = marked.sum(1)
+        before = np.cumsum(n_marks) - n_marks  # marks in the rows before row r
+        at = np.arange(R) * B + before  # where row r starts: its B nodes, then its marks
+        where_nodes = (at[:, None] + np.arange(B)[None]).reshape(-1)
+        where_marks = at[mr] + B + (np.arange(len(mr)) - before[mr])
+        M = R * B + len(mr)
+        out_ids, out_labels = np.empty(M, dtype=object), np.empty(M, dtype=object)
+        out_xy, out_colors, out_radii = np.empty((M, 2)), np.empty((M, 3), dtype=np.int64), np.empty(M)
+        out_ids[where_nodes], out_labels[where_nodes] = np.tile(ids, R), row_labels.reshape(-1)
+        out_xy[where_nodes], out_colors[where_nodes], out_radii[where_nodes] = np.tile(xy, (R, 1)), \
+            row_colors.reshape(-1, 3), NODE_RADIUS
+        out_ids[where_marks], out_labels[where_marks] = self._mark_ids[mu], "✕"
+        out_xy[where_marks], out_colors[where_marks], out_radii[where_marks] = self._mark_xy[mu], DROPPED_COLOR, \
+            MARK_RADIUS
+        return out_ids, out_labels, out_xy, out_colors, out_radii, B + n_marks
 
     def _events(self, events: list[tuple[int, str, str, bool]], chunks: list[Any]) -> None:
         import rerun as rr

@@ -158,7 +158,7 @@ class RerunSink:
         """From step k on, the arc src -> dst (0 = leader) is ``state``: "ok" or "dropped".
 
         At every step where it is an arc of the current graph, a dropped arc leaves the graph's
-        edges and gets a red ✕ in ``graph/dropped``, with an event line where it drops and where
+        edges and gets a red ✕ beside it (a node of ``graph``), with an event line where it drops and where
         it is back, until it is marked "ok" again. For a change the block's fault record does not
         carry (``log_block(faults=...)`` draws the record's own drops, and the same way).
         """
