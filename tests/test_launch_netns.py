@@ -88,12 +88,17 @@ def placement(hosts: Namespaces, tmp: Path, scenario: str, *, topology: str = "m
     return path, run_id, out
 
 
-def assert_nothing_left(hosts: Namespaces, run_id: str) -> None:
-    left = wait_gone(run_id, 10)
+def assert_nothing_left(hosts: Namespaces, run_id: str, keep: frozenset[int] = frozenset()) -> None:
+    """No process of the run anywhere, and none in the namespaces but ``keep`` (e.g. sshd
+    listeners: an ssh session's own sshd may take a moment to go once its client has)."""
+    left = wait_gone(run_id, TEARDOWN)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert left == [], f"processes of run {run_id} left behind: {left}"
-    assert all(p == [] for p in hosts.pids().values()), f"processes left in the namespaces: {hosts.pids()}"
+    deadline = time.monotonic() + TEARDOWN
+    while any(others := {ns: set(p) - keep for ns, p in hosts.pids().items()}.values()):
+        assert time.monotonic() < deadline, f"processes left in the namespaces: {others}"
+        time.sleep(0.1)
 
 
 def cut_for(hosts: Namespaces, a: str, b: str, seconds: float) -> None:
@@ -113,12 +118,30 @@ def end_launch(hosts: Namespaces, p: subprocess.Popen, run_id: str) -> None:
     assert_nothing_left(hosts, run_id)
 
 
-def launch(hosts: Namespaces, path: Path, run_id: str) -> subprocess.CompletedProcess:
+def launch(hosts: Namespaces, path: Path, run_id: str, keep: frozenset[int] = frozenset()) -> subprocess.CompletedProcess:
     try:
         return subprocess.run(CLI + ["launch", str(path), "--rerun", "off", "--quiet"], capture_output=True,
                               text=True, timeout=WAIT)
     finally:
-        assert_nothing_left(hosts, run_id)
+        assert_nothing_left(hosts, run_id, keep)
+
+
+def interrupt_launch(hosts: Namespaces, path: Path, run_id: str, deadline: float,
+                     keep: frozenset[int] = frozenset()) -> None:
+    """Start ``poscon launch``, Ctrl-C it once step 1 is done: it exits 130 and leaves nothing."""
+    p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        progress = Progress(p)
+        assert progress.wait_for_step(1, WAIT), progress.text()
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=deadline + TEARDOWN + 20)
+        assert p.returncode == 130, progress.text()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+        assert_nothing_left(hosts, run_id, keep)
 
 
 def assert_equals_simulate(out: Path, scenario: str, steps: int, seed: int, tmp: Path, *flags: str) -> None:
@@ -212,21 +235,9 @@ def test_launch_through_remote_prefixes_copies_checks_gathers_and_kills_by_pid(h
 def test_ctrl_c_of_launch_leaves_no_process_on_any_host(hosts, tmp_path):
     path, run_id, out = placement(hosts, tmp_path, "paper-repaired", steps=10**6, remote=True,
                                   run="rate = 200.0")
-    p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    try:
-        progress = Progress(p)
-        assert progress.wait_for_step(1, WAIT), progress.text()
-        p.send_signal(signal.SIGINT)
-        p.wait(timeout=DEADLINE + TEARDOWN + 20)
-        assert p.returncode == 130, progress.text()
-        s = json.loads((out / "summary.json").read_text())  # the clock wrote the partial record
-        assert s["status"] == "aborted" and s["runtime"]["last_complete_step"] > 0
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(timeout=10)
-        assert_nothing_left(hosts, run_id)
+    interrupt_launch(hosts, path, run_id, DEADLINE)
+    s = json.loads((out / "summary.json").read_text())  # the clock wrote the partial record
+    assert s["status"] == "aborted" and s["runtime"]["last_complete_step"] > 0
 
 
 def test_an_address_that_is_not_the_namespaces_is_refused_before_anything_starts(hosts, tmp_path):

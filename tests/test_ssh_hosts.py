@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import time
 import uuid
@@ -21,8 +20,7 @@ from typing import Iterator
 import pytest
 
 from tests.netns import Namespaces, netns_unavailable
-from tests.test_launch_netns import CLI, SLACK_DEADLINE, TEARDOWN, WAIT, Progress, assert_equals_simulate
-from tests.test_runtime import wait_gone
+from tests.test_launch_netns import CLI, SLACK_DEADLINE, assert_equals_simulate, interrupt_launch, launch
 
 pytestmark = pytest.mark.slow
 
@@ -103,8 +101,8 @@ class SshHosts:
                 p.kill()
                 p.wait()
 
-    def listeners(self) -> set[int]:
-        return {p.pid for p in self.procs}  # `ip netns exec` execs sshd: the same pid
+    def listeners(self) -> frozenset[int]:
+        return frozenset(p.pid for p in self.procs)  # `ip netns exec` execs sshd: the same pid
 
     def prefix(self, ns: str) -> str:
         return (f"ssh -i {self.key} -p {PORT} -o BatchMode=yes -o StrictHostKeyChecking=no "
@@ -136,31 +134,9 @@ def placement(lab: tuple[Namespaces, SshHosts], tmp: Path, steps: int, run: str 
     return path, run_id, out
 
 
-def assert_nothing_left(lab: tuple[Namespaces, SshHosts], run_id: str) -> None:
-    """No process of the run anywhere, and nothing in the namespaces but the sshd listeners (an
-    ssh session's own sshd may take a moment to go once its client has)."""
-    hosts, ssh = lab
-    left = wait_gone(run_id, TEARDOWN)
-    for pid in left:
-        os.kill(pid, signal.SIGKILL)
-    assert left == [], f"processes of run {run_id} left behind: {left}"
-    deadline = time.monotonic() + TEARDOWN
-    while (others := {ns: set(p) - ssh.listeners() for ns, p in hosts.pids().items()}) and any(others.values()):
-        assert time.monotonic() < deadline, f"processes left in the namespaces: {others}"
-        time.sleep(0.1)
-
-
-def launch(lab: tuple[Namespaces, SshHosts], path: Path, run_id: str) -> subprocess.CompletedProcess:
-    try:
-        return subprocess.run(CLI + ["launch", str(path), "--rerun", "off", "--quiet"], capture_output=True,
-                              text=True, timeout=WAIT)
-    finally:
-        assert_nothing_left(lab, run_id)
-
-
 def test_launch_over_real_ssh_equals_simulate_and_leaves_nothing(lab, tmp_path):
     path, run_id, out = placement(lab, tmp_path, 300)
-    cp = launch(lab, path, run_id)
+    cp = launch(lab[0], path, run_id, lab[1].listeners())
     assert cp.returncode == 0, cp.stderr
     for name in "bc":
         work = tmp_path / f"work-{name}-{run_id}"
@@ -171,16 +147,4 @@ def test_launch_over_real_ssh_equals_simulate_and_leaves_nothing(lab, tmp_path):
 
 def test_ctrl_c_of_a_launch_over_ssh_kills_the_remote_agents(lab, tmp_path):
     path, run_id, out = placement(lab, tmp_path, 10**6, run="rate = 200.0")
-    p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    try:
-        progress = Progress(p)
-        assert progress.wait_for_step(1, WAIT), progress.text()
-        p.send_signal(signal.SIGINT)
-        p.wait(timeout=SLACK_DEADLINE + TEARDOWN + 20)
-        assert p.returncode == 130, progress.text()
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(timeout=10)
-        assert_nothing_left(lab, run_id)
+    interrupt_launch(lab[0], path, run_id, SLACK_DEADLINE, lab[1].listeners())
