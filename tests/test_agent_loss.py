@@ -289,7 +289,8 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
     by hand brings it back; the run completes, the record marks its absence, and it replays
     exactly unless a follower counted a revoked state (then the record says so)."""
     sc = load_scenario(SC)
-    T = 3000
+    T = 6000  # 20 s at 300 steps/s: room after the kill, the 5 s wait and the rejoiner's start-up
+    # (at T = 3000 a CI run once ended before the rejoin: absent to the end)
     run_id = "K" + uuid.uuid4().hex[:10]
     out = tmp_path / "run"
     p = subprocess.Popen(CLI + ["run", SC, "--steps", str(T), "--rate", "300", "--on-agent-loss", "continue",
