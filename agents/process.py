@@ -19,7 +19,8 @@ from typing import Callable, Sequence
 
 from typing import TYPE_CHECKING
 
-from poscon.shared.cli.args import add_runtime_args, runtime_options
+from poscon.shared.cli.args import (add_runtime_args, check_link_timeout, planned_steps, runtime_design,
+                                   runtime_options)
 from poscon.shared.errors import ScenarioError
 
 if TYPE_CHECKING:  # the state machines and the model load numpy: imported by the mains, so --help is instant
@@ -60,22 +61,9 @@ def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
     return p
 
 
-def planned_steps(sc: Scenario, steps: int | None) -> int:
-    """T of a run: ``--steps`` if given, else the scenario's; ``ScenarioError`` below 1."""
-    T = sc.steps if steps is None else steps
-    if T < 1:
-        raise ScenarioError("--steps", f"must be >= 1, found {T}")
-    return T
-
 
 def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGains, float]:
-    from poscon.shared.model.gains import read_design
-
-    if design_path is not None:
-        d = read_design(design_path, sc)
-    else:  # lazy: only a follower started without a design pays for the solvers
-        from poscon.shared.theory.design import resolve_design
-        d = resolve_design(sc)
+    d = runtime_design(sc, design_path)
     return d.for_follower(fid), d.mu
 
 
@@ -93,16 +81,6 @@ def freeze_points(values: Sequence[str]) -> tuple[tuple[int, float], ...]:
         out.append((step, seconds))
     return tuple(out)
 
-
-def check_link_timeout(link_timeout: float | None, deadline: float, delays: bool) -> None:
-    """``--link-timeout`` must be positive, below the deadline (else the clock aborts the step
-    first), and is not combined with delayed links (a late delayed state is not modelled)."""
-    if link_timeout is None:
-        return
-    if not (0 < link_timeout < deadline):
-        raise ScenarioError("--link-timeout", f"must be in (0, --deadline = {deadline:g}) seconds, found {link_timeout!r}")
-    if delays:
-        raise ScenarioError("--link-timeout", "is not supported with a fault plan that delays links")
 
 
 def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions, identity: str,

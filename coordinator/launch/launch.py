@@ -63,7 +63,7 @@ def _run_options(pl: Placement, run_id: str) -> tuple[RuntimeOptions, object, di
         knobs = process_kwargs(Namespace(sched=rt.pop("sched", "batch"), pin_threads="on" if rt.pop("pin_threads", True)
                                          else "off", zenoh_set=[str(v) for v in rt.pop("zenoh_set", [])], secure=None))
         runtime = RuntimeOptions(run_id=run_id, **rt, **knobs)
-        from poscon.agents.process import check_link_timeout
+        from poscon.shared.cli.args import check_link_timeout
         check_link_timeout(agents.get("link_timeout"), runtime.deadline, False)
         return runtime, ClockOptions(**pace), agents
     except ScenarioError as e:
@@ -73,7 +73,7 @@ def _run_options(pl: Placement, run_id: str) -> tuple[RuntimeOptions, object, di
 def plan_placement(pl: Placement, *, out: Path | None, run_id: str | None, rerun_argv: tuple[str, ...],
                    quiet: bool) -> tuple[RunPlan, dict[str, str]]:
     """The run plan of a placement and where each process goes (``ScenarioError``: exit 2)."""
-    from poscon.agents.process import planned_steps
+    from poscon.shared.cli.args import planned_steps
     from poscon.coordinator.runtime.faults import run_plan
     from poscon.shared.model.load import load_scenario
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from poscon.coordinator.viz.options import RerunOptions, add_rerun_args, options_from_args
-from poscon.shared.cli.args import add_agent_loss_arg, add_runtime_args, runtime_options
+from poscon.shared.cli.args import add_agent_loss_arg, add_runtime_args, runtime_design, runtime_options
 from poscon.shared.cli.exits import EXIT_INTERRUPTED, EXIT_OK
 from poscon.shared.errors import RunError
 from poscon.shared.wire.messages import DEFAULT_WINDOW, MAX_WINDOW, STARTUP_TIMEOUT
@@ -76,11 +76,10 @@ def _print_progress(k: int, T: int) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = clock_parser().parse_args(argv)
-    from poscon.agents.process import planned_steps
+    from poscon.shared.cli.args import planned_steps
     from poscon.coordinator.runtime.clock import Clock, ClockOptions
     from poscon.coordinator.runtime.faults import run_plan, run_realization
     from poscon.coordinator.runtime.recorder import Recorder, runtime_summary
-    from poscon.shared.model.gains import read_design
     from poscon.shared.model.load import load_scenario
     from poscon.shared.transport.process import SignalStop, prepare_runtime_process, quiet_gc
     from poscon.shared.transport.acl import CLOCK
@@ -105,11 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           on_agent_loss=args.on_agent_loss)
     plan = run_plan(sc, args.faults)
     faults = None if plan is None else run_realization(plan, sc, T, args.seed)
-    if args.design is not None:
-        design = read_design(args.design, sc)
-    else:
-        from poscon.shared.theory.design import resolve_design
-        design = resolve_design(sc)
+    design = runtime_design(sc, args.design)
     out = args.out if args.out is not None else default_out(sc, opts.run_id)
     sink = open_sink(options_from_args(args, out), sc, design,
                      {"scenario": sc.name, "N": sc.N, "mu": design.mu, "controller": sc.controller,

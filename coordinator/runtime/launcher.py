@@ -410,7 +410,7 @@ def run_parser() -> argparse.ArgumentParser:
 
 def plan_from_args(args: argparse.Namespace) -> RunPlan:
     """The validated plan (``ScenarioError`` names the flag: exit 2 before any process starts)."""
-    from poscon.agents.process import planned_steps
+    from poscon.shared.cli.args import planned_steps
     from poscon.coordinator.runtime.clock import ClockOptions
     from poscon.coordinator.runtime.faults import run_plan
     from poscon.shared.model.load import load_scenario
@@ -418,7 +418,7 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
     sc = load_scenario(args.scenario)
     path = Path(args.scenario)
     scenario_arg = str(path.resolve()) if path.is_file() else args.scenario
-    from poscon.agents.process import check_link_timeout
+    from poscon.shared.cli.args import check_link_timeout
 
     faults = run_plan(sc, args.faults)  # a bad plan names file, fault and field here, before any process
     runtime = RuntimeOptions(run_id=args.run_id or new_run_id(), deadline=float(args.deadline),

@@ -102,7 +102,7 @@ class RunView:
         return RunView(
             sc=sc, shapes=Shapes.of(sc), paths=EntityPaths.for_ids(sc.ids),
             C0=np.asarray(sc.leader.C, dtype=float),
-            arcs=tuple(tuple(sorted(set(g.arcs) | {(0, i) for i in g.leader})) for g in sc.graphs),
+            arcs=tuple(g.links for g in sc.graphs),
             graph_names=tuple(g.name for g in sc.graphs), info_markdown=info_markdown(sc, design, meta))
 
 

@@ -1,5 +1,7 @@
 """The flags every poscon runtime program shares, as argparse arguments (``add_runtime_args``),
-and their conversion into the validated ``transport.options.RuntimeOptions`` (``runtime_options``).
+and their conversion into the validated ``transport.options.RuntimeOptions`` (``runtime_options``);
+also what the clock, the agents and the launchers read alike from their own flags: T
+(``planned_steps``), ``--link-timeout`` (``check_link_timeout``) and the design (``runtime_design``).
 Pure argparse, no zenoh at import, so ``--help`` stays instant (zenoh is loaded only to check
 ``--zenoh-set`` pairs).
 
@@ -21,10 +23,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from poscon.shared.errors import ScenarioError
 from poscon.shared.transport.options import DEFAULT_DEADLINE, MODES, SCHED_POLICIES, RuntimeOptions
+
+if TYPE_CHECKING:
+    from poscon.shared.model.gains import Design
+    from poscon.shared.model.scenario import Scenario
 
 
 def add_runtime_args(parser: argparse.ArgumentParser, *, run_id_required: bool = False) -> None:
@@ -77,6 +83,38 @@ def add_sched_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> 
     parser.add_argument("--sched", choices=SCHED_POLICIES, default="batch",
                         help="Linux scheduling policy: batch (default; a woken agent waits for the running "
                              "one to block instead of preempting it mid-step) or normal")
+
+
+def planned_steps(sc: "Scenario", steps: int | None) -> int:
+    """T of a run: ``--steps`` if given, else the scenario's; ``ScenarioError`` below 1."""
+    T = sc.steps if steps is None else steps
+    if T < 1:
+        raise ScenarioError("--steps", f"must be >= 1, found {T}")
+    return T
+
+
+def check_link_timeout(link_timeout: float | None, deadline: float, delays: bool) -> None:
+    """``--link-timeout`` must be positive, below the deadline (else the clock aborts the step
+    first), and is not combined with delayed links (a late delayed state is not modelled)."""
+    if link_timeout is None:
+        return
+    if not (0 < link_timeout < deadline):
+        raise ScenarioError("--link-timeout", f"must be in (0, --deadline = {deadline:g}) seconds, found {link_timeout!r}")
+    if delays:
+        raise ScenarioError("--link-timeout", "is not supported with a fault plan that delays links")
+
+
+def runtime_design(sc: "Scenario", path: Path | None) -> "Design":
+    """The design of a runtime program (``--design``): read from ``path`` (design.json) when
+    given, else computed for ``sc``. The solvers are imported only then, so an agent started
+    with a design file never loads them."""
+    if path is not None:
+        from poscon.shared.model.gains import read_design
+
+        return read_design(path, sc)
+    from poscon.shared.theory.design import resolve_design
+
+    return resolve_design(sc)
 
 
 def runtime_options(ns: argparse.Namespace) -> RuntimeOptions:

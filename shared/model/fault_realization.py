@@ -144,9 +144,8 @@ class FaultRealization:
 # ---- construction and validation (one path for planned and recorded realizations) -------------
 
 def graph_link_rows(g: Graph) -> np.ndarray:
-    """(L, 2) rows [j, i] of graph g, sorted: leader links [0, i] then the arcs."""
-    rows = [(0, i) for i in g.leader] + list(g.arcs)
-    return np.array(sorted(rows), dtype=np.int64).reshape(-1, 2)
+    """(L, 2) rows [j, i] of graph g, sorted: leader links [0, i] then the arcs (``Graph.links``)."""
+    return np.array(g.links, dtype=np.int64).reshape(-1, 2)
 
 
 def _base(sc: Scenario) -> int:

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from poscon.shared.errors import ScenarioError
+from poscon.shared.model.fields import integer, is_int, is_number
 from poscon.shared.model.scenario import Scenario
 
 MAX_DELAY = 16
@@ -180,29 +181,23 @@ class _At:
 
     label: str
 
+    def where(self, key: str) -> str:
+        return f"{self.label}: {key}" if key else self.label
+
     def err(self, key: str, problem: str) -> ScenarioError:
-        return ScenarioError(f"{self.label}: {key}" if key else self.label, problem)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
+        return ScenarioError(self.where(key), problem)
 
 
 def _int(at: _At, t: dict, key: str, minimum: int, default: int | None = None) -> int | None:
+    """An integer >= minimum (``fields.integer``), or None where it may be left out."""
     v = t.get(key, default)
-    if v is None:
-        return None
-    if not _is_int(v):
-        raise at.err(key, f"expected an integer, found {v!r}")
-    if v < minimum:
-        raise at.err(key, f"must be >= {minimum}, found {v}")
-    return v
+    return None if v is None else integer(at.where(key), v, minimum)
 
 
 def _real(at: _At, t: dict, key: str, default: float, lo: float, hi: float) -> float:
     """A finite number in [lo, hi] (a probability: [0, 1])."""
     v = t.get(key, default)
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+    if not is_number(v) or not math.isfinite(v):
         raise at.err(key, f"expected a finite number, found {v!r}")
     if not lo <= v <= hi:
         raise at.err(key, f"must be in [{lo:g}, {hi:g}], found {v}")
@@ -211,13 +206,11 @@ def _real(at: _At, t: dict, key: str, default: float, lo: float, hi: float) -> f
 
 def graph_links(sc: Scenario) -> frozenset[Link]:
     """Every link (j, i) of every graph of ``sc``: follower arcs and leader links (0, i)."""
-    out = {a for g in sc.graphs for a in g.arcs}
-    out.update((0, i) for g in sc.graphs for i in g.leader)
-    return frozenset(out)
+    return frozenset(a for g in sc.graphs for a in g.links)
 
 
 def _link(at: _At, n: int, pair: Any, ids: frozenset[int], known: frozenset[Link]) -> Link:
-    if not isinstance(pair, list) or len(pair) != 2 or not all(_is_int(v) for v in pair):
+    if not isinstance(pair, list) or len(pair) != 2 or not all(is_int(v) for v in pair):
         raise at.err("links", f"entry {n} is {pair!r}, expected a pair of agent ids [j, i] (i hears j)")
     j, i = pair
     if i == 0:
@@ -265,7 +258,7 @@ def _window(at: _At, t: dict, sc: Scenario) -> dict[str, Any]:
 
 def _agent(at: _At, t: dict, kind: str, sc: Scenario) -> int:
     v = t["agent"]
-    if not _is_int(v):
+    if not is_int(v):
         raise at.err("agent", f"expected a follower id, found {v!r}")
     if v == 0:
         raise at.err("agent", f"a {kind} of the leader (0) is not supported: its state is every "

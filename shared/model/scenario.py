@@ -86,6 +86,12 @@ class Graph:
     leader: tuple[int, ...]
     """Followers that receive the leader's state (a_i0 = 1), sorted."""
 
+    @property
+    def links(self) -> tuple[tuple[int, int], ...]:
+        """Every link (j, i) of the graph, sorted: the leader links (0, i) first, then the arcs. The
+        one numbering of links that fault masks, grants and the viewer share."""
+        return tuple(sorted([(0, i) for i in self.leader] + list(self.arcs)))
+
 
 @dataclass(frozen=True)
 class Switching:
