@@ -20,8 +20,9 @@ repetitions are interleaved. Figures, against issue 13's targets:
 
 ``--helics`` also runs ``../shared/bench/helics/run.sh --ns N --cores tcp`` (its venv is made on
 first use) for the same N, in the same session, with ``--helics-steps`` steps (fewer than poscon's:
-HELICS does ~11 steps/s at N = 100 here). Scenarios: ``generate_scenario(N, seed=1,
-extra_edges=0)`` as in bench_runtime.py (per graph a random spanning tree, like HELICS' ring).
+HELICS did 3.3-11 steps/s at N = 100 on these machines) within ``--helics-timeout`` seconds.
+Scenarios: ``generate_scenario(N, seed=1, extra_edges=0)`` as in bench_runtime.py (per graph a
+random spanning tree, like HELICS' ring).
 """
 
 from __future__ import annotations
@@ -120,18 +121,22 @@ def one_run(scenario: str, steps: int, tmp: Path, router: str = "clock", transpo
     except (OSError, ValueError):
         return {"ok": False, "error": "\n".join(state.get("err", []))[-300:] or stdout[-300:]}
     rt = s["runtime"]
-    return {"ok": p.returncode == 0 and s.get("status") == "ok", "steps_per_s": rt.get("steps_per_s"),
+    ok = p.returncode == 0 and s.get("status") == "ok"
+    # a failed run: the summary's error, and what the launcher said (which process failed first)
+    said = "" if ok else "\n    ".join(["", *[ln for ln in state.get("err", []) if ln.strip()][-12:]])
+    return {"ok": ok, "steps_per_s": rt.get("steps_per_s"),
             "step0_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
             "roll_call_s": rt.get("roll_call_s"), "pss_mb": pss_max, "load": load,
-            "error": (s.get("error") or {}).get("message")}
+            "error": f"{(s.get('error') or {}).get('message')}{said}"}
 
 
-def helics(n: int, steps: int) -> str:
+def helics(n: int, steps: int, timeout: float) -> str:
     if not HELICS.is_file():
         return f"HELICS benchmark not found at {HELICS}"
-    cmd = ["bash", str(HELICS), "--ns", str(n), "--cores", "tcp", "--reps", "1", "--steps", str(steps)]
+    cmd = ["bash", str(HELICS), "--ns", str(n), "--cores", "tcp", "--reps", "1", "--steps", str(steps),
+           "--timeout", repr(timeout)]
     load = os.getloadavg()[0]
-    cp = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    cp = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout + 600)
     lines = [ln for ln in cp.stdout.splitlines() if ln.startswith("helics ")]
     return "\n".join(lines) + f"  (load before: {load:.1f})" if lines else (cp.stdout[-500:] + cp.stderr[-500:])
 
@@ -165,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--transport", choices=("unix", "tcp"), default="unix", help="links of the clock-router runs")
     ap.add_argument("--helics", action="store_true", help="also run HELICS (tcp core) at the same N")
     ap.add_argument("--helics-steps", type=int, default=300)
+    ap.add_argument("--helics-timeout", type=float, default=900.0, help="seconds one HELICS run may take (its "
+                    "own default, 180, is too short for N = 100 on a slow host: 3.3 steps/s seen)")
     ap.add_argument("--json", type=Path, default=None, help="write every run's figures here")
     a = ap.parse_args(argv)
     print(f"# poscon scale benchmark  cpus={os.cpu_count()}  python {sys.version.split()[0]}", flush=True)
@@ -182,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                 results += [dict(x, N=n, steps=a.steps, router=r) for x in runs[r]]
                 report(n, a.steps, runs[r], r)
             if a.helics:
-                print(helics(n, a.helics_steps), flush=True)
+                print(helics(n, a.helics_steps, a.helics_timeout), flush=True)
     if a.json:
         a.json.write_text(json.dumps(results, indent=1))
     return 0
