@@ -16,6 +16,10 @@ repetitions are interleaved. Figures, against issue 13's targets:
 - follower PSS: the largest proportional set size of any follower (``/proc/PID/smaps_rollup``),
   sampled once, at the end of the run (once ``T - margin`` steps are done: walking the page tables
   slows the run it measures, so once only; target <= 30 MB);
+- follower cost: CPU time (user + system, all threads) and voluntary context switches (the
+  wake-ups: each is a block and a wake-up of one of its threads) of all followers between the
+  progress lines at T/4 and 3T/4, per follower and step (``/proc/PID/task/*/stat`` and
+  ``status``: no page walk). 2 cores / (N x CPU per follower-step) bounds the rate;
 - load: the 1-minute load average before each run (figures under load are not the machine's).
 
 ``--helics`` also runs ``../shared/bench/helics/run.sh --ns N --cores tcp`` (its venv is made on
@@ -92,6 +96,24 @@ def run_argv(router: str, scenario: str, steps: int, out: Path, run_id: str, tra
     return cli + ["launch", str(placement), "--rerun", "off"]
 
 
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cost_sample(pids: list[int]) -> tuple[float, int]:
+    """(CPU seconds, voluntary context switches) of the processes ``pids``, summed over their threads."""
+    cpu, woken = 0, 0
+    for pid in pids:
+        try:
+            for t in Path(f"/proc/{pid}/task").iterdir():
+                f = (t / "stat").read_text().rsplit(")", 1)[1].split()
+                cpu += int(f[11]) + int(f[12])  # utime, stime
+                woken += next(int(ln.split()[1]) for ln in (t / "status").read_text().splitlines()
+                              if ln.startswith("voluntary_ctxt_switches"))
+        except (OSError, StopIteration):
+            pass  # a thread or process that just ended
+    return cpu / _TICK, woken
+
+
 def one_run(scenario: str, steps: int, tmp: Path, router: str = "clock", transport: str = "unix") -> dict:
     run_id = "S" + uuid.uuid4().hex[:10]
     out = tmp / run_id
@@ -103,9 +125,14 @@ def one_run(scenario: str, steps: int, tmp: Path, router: str = "clock", transpo
     reader = threading.Thread(target=_progress, args=(p.stderr, state), daemon=True)
     reader.start()
     pss_max = None
+    marks: list[tuple[int, int, float, int]] = []
+    """(step, followers, CPU s, wake-ups) at the progress lines past T/4 and 3T/4."""
     # the progress lines come every 2 s: sample once the last such interval has begun
     margin = max(1, steps // 10)
     while p.poll() is None:
+        if len(marks) < 2 and state["k"] >= (1 + 2 * len(marks)) * steps // 4:
+            pids = follower_pids(run_id)
+            marks.append((state["k"], len(pids), *cost_sample(pids)))
         if pss_max is None and state["k"] >= steps - margin:
             pids = follower_pids(run_id)
             values = [v for v in map(pss, pids) if v is not None]
@@ -124,7 +151,11 @@ def one_run(scenario: str, steps: int, tmp: Path, router: str = "clock", transpo
     ok = p.returncode == 0 and s.get("status") == "ok"
     # a failed run: the summary's error, and what the launcher said (which process failed first)
     said = "" if ok else "\n    ".join(["", *[ln for ln in state.get("err", []) if ln.strip()][-12:]])
-    return {"ok": ok, "steps_per_s": rt.get("steps_per_s"),
+    cost = {}
+    if len(marks) == 2 and marks[1][0] > marks[0][0] and marks[0][1]:
+        fs = (marks[1][0] - marks[0][0]) * marks[0][1]  # follower-steps between the marks
+        cost = {"cpu_us": 1e6 * (marks[1][2] - marks[0][2]) / fs, "wakeups": (marks[1][3] - marks[0][3]) / fs}
+    return {"ok": ok, "steps_per_s": rt.get("steps_per_s"), **cost,
             "step0_s": (rt["step0_wall_time"] - t0) if rt.get("step0_wall_time") else None,
             "roll_call_s": rt.get("roll_call_s"), "pss_mb": pss_max, "load": load,
             "error": f"{(s.get('error') or {}).get('message')}{said}"}
@@ -150,11 +181,14 @@ def report(n: int, steps: int, runs: list[dict], router: str = "clock") -> None:
     rate = [r["steps_per_s"] for r in ok]
     step0 = [r["step0_s"] for r in ok]
     pss_v = [r["pss_mb"] for r in ok if r["pss_mb"] is not None]
+    cpu, woken = [r["cpu_us"] for r in ok if "cpu_us" in r], [r["wakeups"] for r in ok if "wakeups" in r]
     print(f"N={n:<3} router {router} T={steps}  step 0 median {med(step0):.1f} s [{', '.join(f'{v:.1f}' for v in step0)}] "
           f"(target < {STEP0_TARGET_S:g})  steps/s median {med(rate):.0f} [{', '.join(f'{v:.0f}' for v in rate)}] "
           f"(target >= {RATE_TARGET:g})  follower PSS max "
           + (f"{max(pss_v):.1f} MB" if pss_v else "not sampled") + f" (target <= {PSS_TARGET_MB:g})"
-          f"  load {', '.join(format(r['load'], '.1f') for r in ok)}  ok {len(ok)}/{len(runs)}", flush=True)
+          + (f"  per follower-step: CPU {', '.join(f'{v:.0f}' for v in cpu)} us, wake-ups "
+             f"{', '.join(f'{v:.2f}' for v in woken)}" if cpu else "")
+          + f"  load {', '.join(format(r['load'], '.1f') for r in ok)}  ok {len(ok)}/{len(runs)}", flush=True)
     for r in runs:
         if not r["ok"]:
             print(f"  failed run: {r.get('error')}", flush=True)
