@@ -61,7 +61,6 @@ def agent_parser(prog: str, with_id: bool) -> argparse.ArgumentParser:
     return p
 
 
-
 def _gains(sc: Scenario, design_path: Path | None, fid: int) -> tuple[FollowerGains, float]:
     d = runtime_design(sc, design_path)
     return d.for_follower(fid), d.mu
@@ -80,7 +79,6 @@ def freeze_points(values: Sequence[str]) -> tuple[tuple[int, float], ...]:
             raise ScenarioError("--freeze-at", f"needs a step >= 0 and 0 < seconds <= 3600, found {v!r}")
         out.append((step, seconds))
     return tuple(out)
-
 
 
 def run_agent(agent_factory: Callable[[Bus], AgentBase], opts: RuntimeOptions, identity: str,
