@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Sequence
+from typing import TYPE_CHECKING
 
-from poscon.shared.cli.exits import EXIT_INVALID, run_main
+from poscon.shared.cli.exits import EXIT_INVALID, remembered_interrupts, run_main
+
+if TYPE_CHECKING:
+    from typing import Sequence
 
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "check": ("poscon.coordinator.commands.check", "main", "check every hypothesis of the paper on a scenario"),
@@ -46,7 +49,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"poscon: error: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return EXIT_INVALID
     module, function, _ = COMMANDS[name]
-    return run_main(getattr(importlib.import_module(module), function), rest, f"poscon {name}")
+
+    def command(argv: Sequence[str] | None) -> int:  # imported in here: a Ctrl-C meanwhile is exit 130 too
+        return getattr(importlib.import_module(module), function)(argv)
+
+    with remembered_interrupts():
+        return run_main(command, rest, f"poscon {name}")
 
 
 if __name__ == "__main__":

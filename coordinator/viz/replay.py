@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
+from poscon.shared.cli.exits import interrupt_taken
 from poscon.shared.errors import ScenarioError
 
 if TYPE_CHECKING:  # numpy and the record load in the functions: `poscon replay --help` stays instant
@@ -173,5 +174,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             threading.Event().wait()
         except KeyboardInterrupt:
-            pass
+            interrupt_taken()  # the way to stop serving: a normal end
     return 0
