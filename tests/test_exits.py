@@ -45,22 +45,24 @@ def test_a_ctrl_c_that_a_library_turned_into_another_error_is_exit_130():
     assert p.stderr.strip() == "poscon x: interrupted"
 
 
-def test_a_ctrl_c_that_python_dropped_in_a_callback_is_still_exit_130():
+def test_a_ctrl_c_that_python_dropped_in_a_callback_still_stops_the_command():
     # a KeyboardInterrupt raised inside __del__ is only reported ("Exception ignored in ..."), and
-    # the command goes on to the end: the interruption must not be lost, nor the report shown
+    # the command would go on to its end: it must stop at its next bytecode instead
     p = run("""
     class Dropping:
         def __del__(self):
             ctrl_c()
     def main(argv):
         Dropping()
+        for _ in range(10**7):
+            pass
         print("went on")
         return 0
     with remembered_interrupts():
         sys.exit(run_main(main, [], "poscon x"))
     """)
     assert p.returncode == 130, p.stderr
-    assert p.stdout.strip() == "went on"
+    assert p.stdout == ""
     assert p.stderr.strip() == "poscon x: interrupted"
 
 

@@ -7,6 +7,7 @@ No traceback for any ``PosconError``: the message says what is wrong and where.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -19,6 +20,10 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_INVALID = 2
 EXIT_INTERRUPTED = 130
+
+
+RESEND_S = 0.01
+"""How long after Python dropped a KeyboardInterrupt the SIGINT comes again (``remembered_interrupts``)."""
 
 
 class _Interrupt:
@@ -42,8 +47,10 @@ def remembered_interrupts() -> Iterator[None]:
     - a library turns it into another error: numpy's C-extension import does (a Ctrl-C while numpy
       loads becomes "ImportError: Importing the numpy C-extensions failed");
     - Python drops it: raised inside a callback whose errors Python only reports ("Exception
-      ignored in ..."; importlib's module-lock callbacks, a ``__del__``), the command goes on.
-      Such a report of a KeyboardInterrupt is not printed (it is no error of the user's).
+      ignored in ..."; importlib's module-lock callbacks, a ``__del__``), the command would go on.
+      Instead of that report, the SIGINT is sent again a moment later, from a thread: were it
+      sent from the hook, its KeyboardInterrupt would come inside the hook and be dropped too;
+      this way it comes in the command's own code.
 
     A SIGINT handler set by someone else, or a call off the main thread, is left alone; the
     previous handler and unraisable hook are back on the way out."""
@@ -53,16 +60,24 @@ def remembered_interrupts() -> Iterator[None]:
         yield
         return
     hook = sys.unraisablehook
+    pending: list[threading.Timer] = []
 
-    def quiet(u: "sys.UnraisableHookArgs") -> None:
-        if not (isinstance(u.exc_type, type) and issubclass(u.exc_type, KeyboardInterrupt)):
+    def again(u: "sys.UnraisableHookArgs") -> None:
+        if isinstance(u.exc_type, type) and issubclass(u.exc_type, KeyboardInterrupt):
+            t = threading.Timer(RESEND_S, os.kill, (os.getpid(), signal.SIGINT))
+            t.daemon = True
+            pending.append(t)
+            t.start()
+        else:
             hook(u)
 
     signal.signal(signal.SIGINT, on_sigint)
-    sys.unraisablehook = quiet
+    sys.unraisablehook = again
     try:
         yield
     finally:
+        for t in pending:  # a command that ended meanwhile is reported by the flag: no SIGINT after it
+            t.cancel()
         signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.unraisablehook = hook
 
