@@ -8,12 +8,9 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import TYPE_CHECKING
+from typing import Sequence
 
 from poscon.shared.cli.exits import EXIT_INVALID, remembered_interrupts, run_main
-
-if TYPE_CHECKING:
-    from typing import Sequence
 
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "check": ("poscon.coordinator.commands.check", "main", "check every hypothesis of the paper on a scenario"),
