@@ -2,7 +2,7 @@
 
 The clock resolves the run's fault plan (``model.fault_realization``) and sends, with each grant,
 the drops and delays of the steps it opens as link masks over each graph's links
-(``messages.Grant``; links numbered as ``graph_link_rows`` sorts them). A follower keeps the bits
+(``messages.Grant``; links numbered as ``Graph.links`` sorts them). A follower keeps the bits
 of its own in-links (``OwnLinks``: one AND per step) and turns each step's into a ``StepLinks``:
 the in-neighbours of graph sigma(k) in ``graphs.neighbours`` order without the dropped ones (so
 the consensus sum runs in the simulator's order over the same terms, bit for bit), and for each
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from typing import Iterator, Mapping, NamedTuple, Sequence
 
-from poscon.shared.model.fault_realization import graph_link_rows
 from poscon.shared.model.scenario import Graph
 from poscon.shared.wire.keys import LEADER_ID
 from poscon.shared.wire.messages import Grant
@@ -37,14 +36,14 @@ def own_links(graphs: Sequence[Graph], fid: int) -> tuple[OwnLinks, ...]:
     """``OwnLinks`` of follower ``fid`` in each graph."""
     out = []
     for g in graphs:
-        sender = {b: int(j) for b, (j, i) in enumerate(graph_link_rows(g).tolist()) if i == fid}
+        sender = {b: int(j) for b, (j, i) in enumerate(g.links) if i == fid}
         out.append(OwnLinks(mask=sum(1 << b for b in sender), sender=sender))
     return tuple(out)
 
 
 def link_counts(graphs: Sequence[Graph]) -> tuple[int, ...]:
     """The number of links of each graph: the width of its masks (``codec.decode_grant``)."""
-    return tuple(len(graph_link_rows(g)) for g in graphs)
+    return tuple(len(g.links) for g in graphs)
 
 
 def bits(m: int) -> Iterator[int]:

@@ -21,13 +21,16 @@ def ctrl_c():
     for _ in range(10**7):  # the handler runs at the next bytecode boundary: here
         pass
     raise SystemExit("the SIGINT never arrived")
+
+def as_poscon(main):  # run main as the poscon program runs a command, exit with its code
+    with remembered_interrupts():
+        sys.exit(run_main(main, [], "poscon x"))
 """
 
 
-def run(body: str, tmp_path=None, env=None) -> subprocess.CompletedProcess:
+def run(body: str) -> subprocess.CompletedProcess:
     code = PRELUDE + textwrap.dedent(body)
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                          cwd=tmp_path, env=env)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
 
 
 def test_a_ctrl_c_that_a_library_turned_into_another_error_is_exit_130():
@@ -38,8 +41,7 @@ def test_a_ctrl_c_that_a_library_turned_into_another_error_is_exit_130():
             ctrl_c()
         except KeyboardInterrupt:
             raise ImportError("Importing the numpy C-extensions failed") from None
-    with remembered_interrupts():
-        sys.exit(run_main(main, [], "poscon x"))
+    as_poscon(main)
     """)
     assert p.returncode == 130, p.stderr
     assert p.stderr.strip() == "poscon x: interrupted"
@@ -58,8 +60,7 @@ def test_a_ctrl_c_that_python_dropped_in_a_callback_still_stops_the_command():
             pass
         print("went on")
         return 0
-    with remembered_interrupts():
-        sys.exit(run_main(main, [], "poscon x"))
+    as_poscon(main)
     """)
     assert p.returncode == 130, p.stderr
     assert p.stdout == ""
@@ -74,8 +75,7 @@ def test_a_command_that_ends_on_ctrl_c_keeps_its_own_exit_code():
         except KeyboardInterrupt:
             interrupt_taken()  # poscon replay serving its viewer: Ctrl-C is how it stops
         return 0
-    with remembered_interrupts():
-        sys.exit(run_main(main, [], "poscon x"))
+    as_poscon(main)
     """)
     assert (p.returncode, p.stderr) == (0, "")
 
