@@ -85,3 +85,43 @@ def test_sigkill_of_the_clock_leaves_a_readable_record_and_no_process(tmp_path):
     finally:
         kill_run(p, run_id)
         p.stderr.close()
+
+
+def agent_pid(run_id: str, fid: int) -> int | None:
+    for pid in run_processes(run_id):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"follower" in argv and b"--id" in argv and argv[argv.index(b"--id") + 1] == str(fid).encode():
+            return pid
+    return None
+
+
+def test_a_dead_agent_the_clock_does_not_see_is_named_by_the_launcher_which_stops_the_run(tmp_path):
+    """The launcher's own safeguard: a follower dies while the clock cannot act (stopped with
+    SIGSTOP); deadline + 3 s later the launcher ends the run itself, exit 1, naming the follower
+    and how it ended, and nothing of the run is left."""
+    deadline = 1.0
+    run_id = "D" + uuid.uuid4().hex[:10]
+    out = tmp_path / "run"
+    p = subprocess.Popen(CLI + ["run", "paper", "--steps", "1000000", "--out", str(out), "--run-id", run_id,
+                                "--rerun", "off", "--deadline", str(deadline), "--quiet"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        end = time.monotonic() + WAIT
+        while time.monotonic() < end and flushed(out) < 50:
+            assert p.poll() is None, p.stderr.read().decode()
+            time.sleep(0.02)  # polling the run directory, not synchronizing with the run
+        clock, follower = clock_pid(run_id), agent_pid(run_id, 3)
+        assert clock is not None and follower is not None
+        os.kill(clock, signal.SIGSTOP)
+        os.kill(follower, signal.SIGKILL)
+        rc = p.wait(timeout=deadline + 3.0 + 20.0)  # + the launcher's bounded teardown
+        err = p.stderr.read().decode()
+        assert rc == 1, err
+        assert "follower 3 (signal 9) ended and the clock did not end the run within 4 s; stopping it" in err, err
+        assert wait_gone(run_id, 10.0) == []
+    finally:
+        kill_run(p, run_id)
+        p.stderr.close()

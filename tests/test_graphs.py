@@ -8,7 +8,7 @@ from numpy.testing import assert_array_equal
 
 from poscon.shared.model.graphs import (adjacency, assumption2, assumption2_sparse, h_matrix, h_sparse,
                                         neighbour_lists, neighbour_table, neighbours, one_way_arcs,
-                                        out_neighbours, possible_neighbours)
+                                        link_partners, out_neighbours, possible_neighbours)
 from poscon.shared.model.load import load_scenario
 from poscon.shared.theory.generate import generate_scenario
 
@@ -59,6 +59,20 @@ def test_neighbour_lists_and_out_neighbours(paper):
             assert out_neighbours(g, i) == frozenset(r for r in paper.ids if i in neighbours(g, r))
     for i in paper.ids:
         assert set(possible_neighbours(paper, i)) == {j for g in paper.graphs for j in neighbours(g, i)}
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_link_partners_are_whom_an_agent_hears_or_is_heard_by_in_some_graph(seed):
+    """Against the neighbour lists: i's partners are its possible neighbours and the followers
+    that hear i in some graph (the leader's: the followers that ever hear it), and nobody else."""
+    sc = generate_scenario(12, seed, n_graphs=3, switching="random")
+    partners = link_partners(sc)
+    assert set(partners) == {0, *sc.ids}
+    hears = {i: set(possible_neighbours(sc, i)) for i in sc.ids}
+    for a, ps in partners.items():
+        assert list(ps) == sorted(set(ps)) and a not in ps
+        heard_by = {i for i in sc.ids if a in hears[i]}
+        assert set(ps) == hears.get(a, set()) | heard_by, a
 
 
 @pytest.mark.parametrize("name", ["paper", "paper-repaired"])

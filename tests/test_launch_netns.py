@@ -336,9 +336,7 @@ def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_repl
     RUN_DIR`` equals it bit for bit -- unless a follower counted a revoked state (a state sent
     just before the cut, whose row was not): then the record says where it differs.
 
-    (In a mesh, a cut between two agents' hosts is recorded the same way, but Zenoh 1.10 peers
-    that found each other by gossip do not link again after the lease closed their link: the run
-    then goes on with every cross link given up at every step.)"""
+    (A cut between two agents' hosts in a mesh: the next test.)"""
     T = 1500
     path, run_id, out = placement(hosts, tmp_path, "paper-repaired", steps=T, topology="router", leader="c",
                                   run='rate = 200.0\nlink_timeout = 0.3\non_agent_loss = "continue"')
@@ -359,4 +357,44 @@ def test_a_three_second_cut_under_link_timeout_and_continue_is_recorded_and_repl
     assert len(record["fault_absent"]) > 0, "nobody was declared lost"
     if s["dropped"]["total"].get("revoked", 0):
         return  # the boundary case the record names: no exact replay to check
+    assert_equals_simulate(out, "paper-repaired", T, 5, tmp_path, "--faults-from", str(out))
+
+
+@pytest.mark.skipif(IPTABLES is not None, reason=f"cannot drop packets here: {IPTABLES}")
+def test_a_mesh_links_again_after_a_cut_longer_than_the_lease(hosts, tmp_path):
+    """A 3 s cut between the two agents' hosts b and c of a mesh (the clock, on a, reaches both),
+    with ``link_timeout`` and ``on_agent_loss = "continue"``: the followers give up on the states
+    that cross the cut (recorded drops) and nobody is lost. The lease closes every b-c link 2 s
+    in; each agent listens on its fixed port (``topology.peer_port``, by default the clock's port
+    + 1 + agent id) and dials its partners of lower id, Zenoh redials when the cut heals, and the
+    drops end there: the last 300 steps have none. (With ``peer_port = 0`` -- free ports, peers
+    that found each other by gossip, which Zenoh 1.10 never links again -- every step of the rest
+    of the run waits link_timeout for each cross link: measured, 1,500 steps did not end in 180 s.)
+    ``poscon simulate --faults-from RUN_DIR`` equals the run bit for bit (unless a state was
+    revoked: then the record says where it differs)."""
+    T = 1500
+    path, run_id, out = placement(hosts, tmp_path, "paper-repaired", steps=T, deadline=SLACK_DEADLINE,
+                                  run='rate = 200.0\nlink_timeout = 0.3\non_agent_loss = "continue"')
+    _, b, c = hosts.names
+    p = subprocess.Popen(CLI + ["launch", str(path), "--rerun", "off"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        progress = Progress(p)
+        assert progress.wait_for_step(100, WAIT), progress.text()
+        cut_for(hosts, b, c, 3.0)
+        p.wait(timeout=WAIT)
+    finally:
+        end_launch(hosts, p, run_id)
+    assert p.returncode == 0, progress.text()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["runtime"]["last_complete_step"] == T
+    record = np.load(out / "trajectory.npz")
+    assert len(record["fault_absent"]) == 0, record["fault_absent"]
+    drops = record["fault_drops"]
+    assert len(drops) > 0, "the cut was not recorded"
+    last = int(drops[:, 0].max())
+    print(f"{len(drops)} links given up, steps {int(drops[:, 0].min())}..{last}")
+    assert last < T - 300, f"links still given up at step {last} of {T}: the mesh did not link again"
+    if s["dropped"]["total"].get("revoked", 0):
+        return
     assert_equals_simulate(out, "paper-repaired", T, 5, tmp_path, "--faults-from", str(out))

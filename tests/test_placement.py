@@ -151,6 +151,17 @@ def test_the_clocks_port_in_use_is_named(tmp_path, capsys):
         refused(tmp_path, text, capsys, "hosts.here: address", f"127.0.0.1 port {port}", "port free")
 
 
+def test_an_agents_port_in_use_is_named_with_its_agent(tmp_path, capsys):
+    """Mesh agents listen on peer_port + id: follower 2 (on host also, probed through its prefix)
+    would take a port some other process holds."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        text = good().replace("[topology]\n", f"[topology]\npeer_port = {port - 2}\n")
+        refused(tmp_path, text, capsys, "hosts.also: address", f"127.0.0.1 port {port} (for the follower 2)")
+
+
 def test_a_python_without_poscon_is_named(tmp_path, capsys):
     refused(tmp_path, good(**{'run = "env"': 'run = "env"\npython = "/nonexistent/python3"'}), capsys,
             "hosts.also: python")
@@ -167,6 +178,12 @@ def test_a_python_without_poscon_is_named(tmp_path, capsys):
     ({"[topology]": '[topology]\nrouter = "clock"'}, ("topology", "apply to mode = \"router\" only")),
     ({"[topology]\nport = ": "[topology]\nport = -1\n# "}, ("topology: port", "0..65535")),
     ({"[topology]\nport = ": "[topology]\nport = 65536\n# "}, ("topology: port", "0..65535")),
+    ({"[topology]\nport = ": "[topology]\npeer_port = -1\nport = "}, ("topology: peer_port", "0..65535")),
+    ({"[topology]": '[topology]\nmode = "router"\npeer_port = 9000'}, ("topology: peer_port", "mesh\" only")),
+    ({"[topology]\nport = ": "[topology]\npeer_port = 65533\nport = "}, ("topology: peer_port", "65533..65538",
+                                                                        "past 65535")),
+    ({"[topology]\nport = ": "[topology]\nport = 40000\npeer_port = 39998\n# "},
+     ("topology: peer_port", "39998..40003", "the clock's port 40000")),
     ({"steps = 10": "steps = 0"}, ("steps: --steps", ">= 1")),
     ({"steps = 10": 'steps = "ten"'}, ("steps", "must be int")),
     ({"[topology]": "[run]\ndeadline = -1.0\n[topology]"}, ("run: deadline", "(0, 3600]")),
@@ -196,10 +213,13 @@ def test_a_missing_file_is_refused(tmp_path, capsys):
 
 
 def test_check_of_a_good_file_prints_the_placement_and_starts_nothing(tmp_path, capsys):
-    rc, out, err = launch(tmp_path, good(), capsys, "--check")
+    text = good()
+    port = int(text.split("port = ")[1].split()[0])
+    rc, out, err = launch(tmp_path, text, capsys, "--check")
     assert rc == 0, err
     lines = out.splitlines()
     assert "paper, 5 followers, 10 steps, mesh" in lines[0] and "run placement-test" in lines[0]
+    assert f"port {port}, agents on ports {port + 1}..{port + 6}," in lines[0]
     # follower 2 explicitly on also; 1, 3, 4, 5 round-robin over here, also
     assert lines[1].split()[:2] == ["here", "127.0.0.1"] and lines[1].endswith(": clock, leader, 1, 4")
     assert lines[2].split()[:3] == ["also", "127.0.0.1", "env:"] and lines[2].endswith(": 2, 3, 5")
@@ -223,6 +243,36 @@ def test_paths_are_relative_to_the_placement_file_and_ssh_is_remote():
     assert pl.hosts["also"].run == ("ssh", "-p", "2222", "alice@lab2") and pl.hosts["also"].remote
     assert not pl.hosts["here"].remote and pl.hosts["here"].run == ()
     assert pl.hosts["here"].endpoint(7447) == "tcp/127.0.0.1:7447"
+
+
+def test_a_mesh_agent_listens_on_its_port_and_dials_each_partner_of_lower_id_once(tmp_path):
+    """The network flags ``poscon launch`` gives each agent of a mesh: it listens on its host's
+    address at peer_port + id and connects to the clock and to the agents of lower id it
+    exchanges states with (``graphs.link_partners``): every pair of partners linked by exactly
+    one dialler, so that Zenoh redials the link after a cut."""
+    from poscon.coordinator.launch.launch import PlacedLaunch, plan_placement
+    from poscon.shared.model.graphs import neighbours
+
+    pl = parse_placement(good().replace("port = ", "peer_port = 9100\nport = ", 1), "p.toml", tmp_path)
+    plan, where = plan_placement(pl, out=tmp_path / "out", run_id="r", rerun_argv=(), quiet=True)
+    launch = PlacedLaunch(plan, pl, where, {})
+    launch.endpoint = "tcp/127.0.0.1:7447"
+    sc = plan.sc
+    names = {0: "leader", **{i: f"follower {i}" for i in sc.ids}}
+    dialled = set()
+    for a, name in names.items():
+        argv = launch._net(name)
+        listen = [argv[k + 1] for k, w in enumerate(argv) if w == "--listen"]
+        connect = [argv[k + 1] for k, w in enumerate(argv) if w == "--connect"]
+        assert listen == [f"tcp/127.0.0.1:{9100 + a}"], (name, argv)
+        assert connect[0] == "tcp/127.0.0.1:7447", (name, argv)
+        for ep in connect[1:]:
+            b = int(ep.rsplit(":", 1)[1]) - 9100
+            assert b < a and (b, a) not in dialled, (name, ep)
+            dialled.add((b, a))
+    talk = {tuple(sorted((j, i))) for g in sc.graphs for i in sc.ids for j in neighbours(g, i)}
+    assert dialled == talk
+    assert launch._net("follower3-1") == launch._net("follower 3")  # a restart: the same port and dials
 
 
 def test_an_ipv6_address_gets_brackets_in_its_endpoint():

@@ -27,22 +27,24 @@ PROBE_TIMEOUT = 20.0
 BIND_FAILED, NO_POSCON = 3, 4
 PROBE = r"""
 import socket, sys
-address, port = sys.argv[1], int(sys.argv[2])
-try:
-    family, kind, _, _, addr = socket.getaddrinfo(address, port, type=socket.SOCK_STREAM)[0]
-    with socket.socket(family, kind) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind(addr)
-except OSError as e:
-    print(e, file=sys.stderr)
-    sys.exit(3)
+address = sys.argv[1]
+for port in map(int, sys.argv[2:]):
+    try:
+        family, kind, _, _, addr = socket.getaddrinfo(address, port, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(addr)
+    except OSError as e:
+        print(port, e, file=sys.stderr)
+        sys.exit(3)
 try:
     import poscon.coordinator.cli
 except Exception as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(4)
 """
-"""Run on a host with its interpreter: the address (and port) can be bound there, poscon imports."""
+"""Run on a host with its interpreter: the address (and each port) can be bound there, poscon
+imports. A port that fails is the first word of its message."""
 
 SHA256 = "import hashlib, sys; print(hashlib.sha256(open(sys.argv[1], 'rb').read()).hexdigest())"
 
@@ -83,34 +85,39 @@ def _why(cp: subprocess.CompletedProcess) -> str:
     return f"exit {cp.returncode}" + (f": {err[-1]}" if err else "")
 
 
-def probe(source: str, host: Host, port: int = 0) -> None:
-    """Check ``host`` before anything starts: its prefix runs ``true``; its address (and ``port``)
-    can be bound there; its interpreter imports poscon. ``ScenarioError`` names host and field."""
+def probe(source: str, host: Host, ports: dict[int, str] | None = None) -> None:
+    """Check ``host`` before anything starts: its prefix runs ``true``; its address, and each of
+    ``ports`` (port -> the process that will listen there), can be bound there; its interpreter
+    imports poscon. ``ScenarioError`` names host and field."""
     where = f"{source}: hosts.{host.name}"
+    ports = ports or {0: ""}
     if host.run:
         cp = run_on(host, ["true"])
         if cp.returncode != 0:
             raise ScenarioError(f"{where}: run", f"`{shlex.join(command(host, ['true']))}` failed ({_why(cp)})")
     if not host.run and host.python is None:  # this machine, this interpreter: bind right here
-        try:
-            family, kind, _, _, addr = socket.getaddrinfo(host.address, port, type=socket.SOCK_STREAM)[0]
-            with socket.socket(family, kind) as s:
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                s.bind(addr)
-        except OSError as e:
-            raise ScenarioError(f"{where}: address", _not_here(host, port, str(e))) from None
+        for port, who in ports.items():
+            try:
+                family, kind, _, _, addr = socket.getaddrinfo(host.address, port, type=socket.SOCK_STREAM)[0]
+                with socket.socket(family, kind) as s:
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    s.bind(addr)
+            except OSError as e:
+                raise ScenarioError(f"{where}: address", _not_here(host, port, who, str(e))) from None
         return
-    cp = run_on(host, [python_of(host), "-c", PROBE, host.address, str(port)])
+    cp = run_on(host, [python_of(host), "-c", PROBE, host.address, *map(str, ports)])
     if cp.returncode == BIND_FAILED:
-        raise ScenarioError(f"{where}: address", _not_here(host, port, _why(cp)))
+        err = (cp.stderr or b"").decode(errors="replace").strip().splitlines()
+        port = int(err[-1].split()[0]) if err and err[-1].split()[0].isdigit() else 0
+        raise ScenarioError(f"{where}: address", _not_here(host, port, ports.get(port, ""), _why(cp)))
     if cp.returncode == NO_POSCON:
         raise ScenarioError(f"{where}: python", f"{python_of(host)} there cannot import poscon ({_why(cp)})")
     if cp.returncode != 0:
         raise ScenarioError(f"{where}: python", f"{python_of(host)} does not run there ({_why(cp)})")
 
 
-def _not_here(host: Host, port: int, why: str) -> str:
-    what = f"{host.address} port {port}" if port else host.address
+def _not_here(host: Host, port: int, who: str, why: str) -> str:
+    what = f"{host.address} port {port}{f' (for the {who})' if who else ''}" if port else host.address
     return f"cannot listen on {what} on this host ({why}): is it this host's address{' and the port free' if port else ''}?"
 
 

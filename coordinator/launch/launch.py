@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import IO
 
 from poscon.coordinator.launch import hosts as hostops
-from poscon.coordinator.launch.placement import Host, Placement, assign
+from poscon.coordinator.launch.placement import Host, Placement, assign, peer_ports
 from poscon.coordinator.runtime.launcher import Launch, RunPlan, new_run_id
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED
 from poscon.shared.errors import RunError, ScenarioError
@@ -99,10 +99,16 @@ def plan_placement(pl: Placement, *, out: Path | None, run_id: str | None, rerun
 
 
 def probe_hosts(pl: Placement, where: dict[str, str]) -> None:
-    """Every host that runs something answers, owns its address and can listen where it must."""
-    listens = {pl.topology.router_host if "router" in where else pl.clock: pl.topology.port}
-    for name in dict.fromkeys(where.values()):
-        hostops.probe(pl.source, pl.hosts[name], listens.get(name, 0))
+    """Every host that runs something answers, owns its address and can listen where it must:
+    the clock's (or the router process's) port, and a mesh's agent ports (``peer_ports``)."""
+    listens: dict[str, dict[int, str]] = {name: {} for name in dict.fromkeys(where.values())}
+    hub = "router" if "router" in where else "clock"
+    listens[where[hub]][pl.topology.port] = hub
+    ids = [int(name.split()[1]) for name in where if name.startswith("follower ")]
+    for agent, port in peer_ports(pl, ids).items():
+        listens[where[agent]][port] = agent
+    for name, ports in listens.items():
+        hostops.probe(pl.source, pl.hosts[name], ports)
 
 
 def scenario_text(spec: str) -> bytes:
@@ -141,6 +147,11 @@ class PlacedLaunch(Launch):
     def __init__(self, plan: RunPlan, pl: Placement, where: dict[str, str], files: dict[str, Path]) -> None:
         super().__init__(plan)
         self.pl, self.where, self.files = pl, where, files
+        self.ports = peer_ports(pl, plan.sc.ids) if plan.mode != "router" else {}
+        """Mesh: agent name -> the port it listens on (empty: free ports)."""
+        if self.ports:
+            from poscon.shared.model.graphs import link_partners
+            self.partners = link_partners(plan.sc)
         self.started_remote: set[str] = set()
         """Remote hosts on which some process was started (their pid files)."""
 
@@ -227,11 +238,23 @@ class PlacedLaunch(Launch):
         """The network flags of agent ``name`` (``leader``, ``follower I``, or launcher.py's
         ``followerI[-K]`` tag of a restart) on its host."""
         m = re.match(r"follower ?(\d+)", name)
-        host = self.pl.hosts[self.where[f"follower {m.group(1)}" if m else name]]
+        agent = f"follower {m.group(1)}" if m else name
         if self.plan.mode == "router":
             return self._common(connect=(self.endpoint,), mode="client")
-        # a peer listens where the others reach it (no relaying since Zenoh 1.9)
-        return self._common(connect=(self.endpoint,), mode="peer", listen=(host.endpoint(0),))
+        # a peer listens where the others reach it (no relaying since Zenoh 1.9); with fixed
+        # ports it also dials its partners of lower id: Zenoh redials those after a cut
+        port = self.ports.get(agent, 0)
+        dial = ()
+        if port:
+            me = int(m.group(1)) if m else 0
+            dial = tuple(self._endpoint_of("leader" if j == 0 else f"follower {j}")
+                         for j in self.partners[me] if j < me)
+        return self._common(connect=(self.endpoint, *dial), mode="peer",
+                            listen=(self.pl.hosts[self.where[agent]].endpoint(port),))
+
+    def _endpoint_of(self, agent: str) -> str:
+        """Where agent ``agent`` listens in a mesh with fixed ports."""
+        return self.pl.hosts[self.where[agent]].endpoint(self.ports[agent])
 
     def scenario_for(self, name: str) -> str:
         """The scenario copy on the host of process ``name``."""
@@ -350,7 +373,9 @@ def describe(plan: RunPlan, pl: Placement, where: dict[str, str]) -> str:
     top = pl.topology
     head = (f"placement {pl.source}: {plan.sc.name}, {plan.sc.N} followers, {plan.steps} steps, {top.mode}"
             + (f" (router: {top.router} on {top.router_host if top.router == 'process' else pl.clock})"
-               if top.mode == "router" else "") + f", port {top.port}, run {plan.run_id}")
+               if top.mode == "router" else "") + f", port {top.port}"
+            + (f", agents on ports {top.peer_port}..{top.peer_port + max(plan.sc.ids)}" if top.mode == "mesh"
+               and top.peer_port else "") + f", run {plan.run_id}")
     lines = [head]
     for host, names in by_host.items():
         h = pl.hosts[host]

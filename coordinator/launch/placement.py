@@ -27,7 +27,7 @@ HOST_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 TOP_KEYS = {"scenario", "design", "faults", "steps", "seed", "out", "run_id", "run", "topology", "hosts", "agents"}
 HOST_KEYS = {"run", "address", "python", "workdir", "remote"}
-TOPOLOGY_KEYS = {"mode", "router", "router_host", "port"}
+TOPOLOGY_KEYS = {"mode", "router", "router_host", "port", "peer_port"}
 AGENT_KEYS = {"clock", "leader", "followers", "spread"}
 RUN_KEYS = {"deadline", "window", "rate", "startup_timeout", "sched", "pin_threads", "zenoh_set", "link_timeout",
             "on_agent_loss"}
@@ -68,6 +68,12 @@ class Topology:
     port: int
     """The TCP port the clock (mesh, ``router = "clock"``) or the router process listens on; 0: a
     free one, reported by that process once it listens (``launch.bound_endpoint``)."""
+    peer_port: int
+    """Mesh: agent a (0: the leader, i: follower i) listens on port ``peer_port + a`` of its host,
+    and dials the partners of lower id it exchanges states with (``graphs.link_partners``), so
+    that a link closed by a cut longer than the lease comes back when the cut heals (Zenoh
+    redials an endpoint it was told to connect to; peers that only found each other by gossip
+    never link again). 0: free ports and gossip only, no relinking. Router mode: 0, unused."""
 
 
 @dataclass(frozen=True)
@@ -189,7 +195,13 @@ def _topology(t: Any, hosts: dict[str, Host], clock: str, source: str) -> Topolo
         # 0: a free port, which the clock (or the router process) reports once it listens
         raise ScenarioError(_where(source, "topology", "port"), f"must be a TCP port in 0..65535 (0: any free "
                             f"one), found {port!r}")
-    return Topology(mode=mode, router=router, router_host=router_host, port=port)
+    if mode == "router" and "peer_port" in t:
+        raise ScenarioError(_where(source, "topology", "peer_port"), "applies to mode = \"mesh\" only")
+    peer_port = t.get("peer_port", port + 1 if mode == "mesh" and port else 0)
+    if isinstance(peer_port, bool) or not isinstance(peer_port, int) or not 0 <= peer_port <= 65535:
+        raise ScenarioError(_where(source, "topology", "peer_port"), f"must be a TCP port in 0..65535 (0: free "
+                            f"ports, no relinking after a long cut), found {peer_port!r}")
+    return Topology(mode=mode, router=router, router_host=router_host, port=port, peer_port=peer_port)
 
 
 def _followers(t: Any, hosts: dict[str, Host], source: str) -> tuple[tuple[int, str], ...]:
@@ -271,4 +283,23 @@ def assign(pl: Placement, ids: Iterable[int]) -> dict[str, str]:
                             "under [agents.followers] or give agents.spread)")
     for k, fid in enumerate(rest):
         out[f"follower {fid}"] = pl.spread[k % len(pl.spread)]
+    peer_ports(pl, ids)  # a port range past 65535 or over the clock's port ends here
     return out
+
+
+def peer_ports(pl: Placement, ids: Iterable[int]) -> dict[str, int]:
+    """Agent name (``leader``, ``follower I``) -> the port it listens on in a mesh
+    (``Topology.peer_port``); empty when the agents take free ports."""
+    first = pl.topology.peer_port
+    if not first:
+        return {}
+    ports = {"leader": first, **{f"follower {i}": first + i for i in ids}}
+    where = _where(pl.source, "topology", "peer_port")
+    last = max(ports.values())
+    if last > 65535:
+        raise ScenarioError(where, f"agents listen on ports {first}..{last} (peer_port + agent id), past 65535: "
+                            "give a lower peer_port")
+    if first <= pl.topology.port <= last:
+        raise ScenarioError(where, f"agents listen on ports {first}..{last} (peer_port + agent id), which take "
+                            f"the clock's port {pl.topology.port}: give a peer_port above it")
+    return ports

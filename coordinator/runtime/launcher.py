@@ -288,6 +288,7 @@ class Launch:
         sel = selectors.DefaultSelector()
         sel.register(clock.stdout, selectors.EVENT_READ)
         agent_died_at: float | None = None
+        dead: list[tuple[str, int]] = []  # the agents ended by then, with their exit codes
         tty = sys.stderr.isatty()
         last_shown = -1.0
         try:
@@ -316,15 +317,17 @@ class Launch:
                     return clock.returncode
                 if self.restarts:
                     self._restart_crashed()
-                if agent_died_at is None and pl.pacing.on_agent_loss == "stop" and any(
-                        p.poll() not in (None, 0) and not self._planned_exit(n, p)
-                                                 for n, p in self.procs.items() if n != "clock"):
-                    agent_died_at = time.monotonic()
+                if agent_died_at is None and pl.pacing.on_agent_loss == "stop":
+                    dead = [(n, p.returncode) for n, p in self.procs.items()
+                            if n != "clock" and p.poll() not in (None, 0) and not self._planned_exit(n, p)]
+                    if dead:
+                        agent_died_at = time.monotonic()
                 # The clock notices a dead agent (liveliness) and ends the run; if it does not
-                # within the deadline, end it ourselves.
+                # within the deadline, end it ourselves (its record then says "interrupted")
                 if agent_died_at is not None and time.monotonic() - agent_died_at > pl.deadline + 3.0:
-                    print("poscon run: an agent died and the clock did not end the run; stopping",
-                          file=sys.stderr)
+                    names = ", ".join(f"{n} ({f'signal {-rc}' if rc < 0 else f'exit code {rc}'})" for n, rc in dead)
+                    print(f"poscon run: {names} ended and the clock did not end the run within "
+                          f"{pl.deadline + 3.0:g} s; stopping it", file=sys.stderr)
                     self.stop_all()
                     return EXIT_FAILED
         finally:

@@ -98,6 +98,17 @@ def possible_neighbours(sc: Scenario, fid: int) -> tuple[int, ...]:
     return tuple(sorted({j for g in sc.graphs for j in neighbours(g, fid)}))
 
 
+def link_partners(sc: Scenario) -> dict[int, tuple[int, ...]]:
+    """agent id (0: the leader) -> the agents it exchanges states with in any graph, either way
+    round, sorted: the pairs a mesh must keep linked (``poscon launch`` dials them)."""
+    partners: dict[int, set[int]] = {0: set(), **{i: set() for i in sc.ids}}
+    for g in sc.graphs:
+        for j, i in g.links:
+            partners[j].add(i)
+            partners[i].add(j)
+    return {a: tuple(sorted(ps)) for a, ps in partners.items()}
+
+
 @dataclass(frozen=True, eq=False)
 class NeighbourTable:
     """In-neighbour lists of one graph, laid out for ``laws.consensus_term`` over all followers.
