@@ -178,6 +178,7 @@ def test_a_python_without_poscon_is_named(tmp_path, capsys):
     ({"[topology]": '[topology]\nrouter = "clock"'}, ("topology", "apply to mode = \"router\" only")),
     ({"[topology]\nport = ": "[topology]\nport = -1\n# "}, ("topology: port", "0..65535")),
     ({"[topology]\nport = ": "[topology]\nport = 65536\n# "}, ("topology: port", "0..65535")),
+    ({"[topology]\nport = ": "[topology]\nport = 65535\n# "}, ("topology: peer_port", "port + 1 = 65536")),
     ({"[topology]\nport = ": "[topology]\npeer_port = -1\nport = "}, ("topology: peer_port", "0..65535")),
     ({"[topology]": '[topology]\nmode = "router"\npeer_port = 9000'}, ("topology: peer_port", "mesh\" only")),
     ({"[topology]\nport = ": "[topology]\npeer_port = 65533\nport = "}, ("topology: peer_port", "65533..65538",

@@ -198,6 +198,9 @@ def _topology(t: Any, hosts: dict[str, Host], clock: str, source: str) -> Topolo
     if mode == "router" and "peer_port" in t:
         raise ScenarioError(_where(source, "topology", "peer_port"), "applies to mode = \"mesh\" only")
     peer_port = t.get("peer_port", port + 1 if mode == "mesh" and port else 0)
+    if "peer_port" not in t and peer_port > 65535:
+        raise ScenarioError(_where(source, "topology", "peer_port"), f"the agents' ports start at port + 1 = "
+                            f"{peer_port} by default, past 65535: give a lower port or a peer_port")
     if isinstance(peer_port, bool) or not isinstance(peer_port, int) or not 0 <= peer_port <= 65535:
         raise ScenarioError(_where(source, "topology", "peer_port"), f"must be a TCP port in 0..65535 (0: free "
                             f"ports, no relinking after a long cut), found {peer_port!r}")
