@@ -42,9 +42,8 @@ from typing import Callable, Iterator, Mapping
 import msgpack
 import numpy as np
 
-from poscon.coordinator.runtime.clock import agent_name
 from poscon.shared.model.graphs import out_neighbours, possible_neighbours
-from poscon.shared.model.scenario import Scenario
+from poscon.shared.model.scenario import Scenario, agent_name
 from poscon.shared.record.rows import Shapes
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState,

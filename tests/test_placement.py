@@ -158,8 +158,11 @@ def test_an_agents_port_in_use_is_named_with_its_agent(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        text = good().replace("[topology]\n", f"[topology]\npeer_port = {port - 2}\n")
-        refused(tmp_path, text, capsys, "hosts.also: address", f"127.0.0.1 port {port} (for the follower 2)")
+        clock = free_port()
+        while port - 2 <= clock <= port + 3:  # the clock's port must lie outside the agents' range
+            clock = free_port()
+        text = GOOD.format(port=clock).replace("[topology]\n", f"[topology]\npeer_port = {port - 2}\n")
+        refused(tmp_path, text, capsys, "hosts.also: address", f"127.0.0.1 port {port} (for follower 2)")
 
 
 def test_a_python_without_poscon_is_named(tmp_path, capsys):

@@ -117,7 +117,8 @@ def probe(source: str, host: Host, ports: dict[int, str] | None = None) -> None:
 
 
 def _not_here(host: Host, port: int, who: str, why: str) -> str:
-    what = f"{host.address} port {port}{f' (for the {who})' if who else ''}" if port else host.address
+    whom = "the leader" if who == "leader" else who
+    what = f"{host.address} port {port}{f' (for {whom})' if who else ''}" if port else host.address
     return f"cannot listen on {what} on this host ({why}): is it this host's address{' and the port free' if port else ''}?"
 
 

@@ -33,6 +33,8 @@ from poscon.coordinator.launch.placement import Host, Placement, assign, peer_po
 from poscon.coordinator.runtime.launcher import Launch, RunPlan, new_run_id
 from poscon.shared.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED
 from poscon.shared.errors import RunError, ScenarioError
+from poscon.shared.model.graphs import link_partners
+from poscon.shared.model.scenario import agent_name
 from poscon.shared.transport.options import RuntimeOptions
 
 INPUTS = "launch"
@@ -149,9 +151,8 @@ class PlacedLaunch(Launch):
         self.pl, self.where, self.files = pl, where, files
         self.ports = peer_ports(pl, plan.sc.ids) if plan.mode != "router" else {}
         """Mesh: agent name -> the port it listens on (empty: free ports)."""
-        if self.ports:
-            from poscon.shared.model.graphs import link_partners
-            self.partners = link_partners(plan.sc)
+        self.partners = link_partners(plan.sc) if self.ports else {}
+        """Mesh with fixed ports: agent id -> the agents it exchanges states with in some graph."""
         self.started_remote: set[str] = set()
         """Remote hosts on which some process was started (their pid files)."""
 
@@ -247,7 +248,7 @@ class PlacedLaunch(Launch):
         dial = ()
         if port:
             me = int(m.group(1)) if m else 0
-            dial = tuple(self._endpoint_of("leader" if j == 0 else f"follower {j}")
+            dial = tuple(self._endpoint_of(agent_name(j))
                          for j in self.partners[me] if j < me)
         return self._common(connect=(self.endpoint, *dial), mode="peer",
                             listen=(self.pl.hosts[self.where[agent]].endpoint(port),))

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from poscon.shared.errors import ScenarioError
+from poscon.shared.model.scenario import agent_name
 
 MODES = ("mesh", "router")
 ROUTERS = ("clock", "process")
@@ -296,13 +297,13 @@ def peer_ports(pl: Placement, ids: Iterable[int]) -> dict[str, int]:
     first = pl.topology.peer_port
     if not first:
         return {}
-    ports = {"leader": first, **{f"follower {i}": first + i for i in ids}}
+    ports = {agent_name(a): first + a for a in (0, *ids)}
     where = _where(pl.source, "topology", "peer_port")
     last = max(ports.values())
     if last > 65535:
-        raise ScenarioError(where, f"agents listen on ports {first}..{last} (peer_port + agent id), past 65535: "
-                            "give a lower peer_port")
+        raise ScenarioError(where, f"agents listen on ports {first}..{last} (peer_port, by default port + 1, "
+                            "plus the agent id), past 65535: give a lower port or peer_port")
     if first <= pl.topology.port <= last:
         raise ScenarioError(where, f"agents listen on ports {first}..{last} (peer_port + agent id), which take "
-                            f"the clock's port {pl.topology.port}: give a peer_port above it")
+                            f"the clock's port {pl.topology.port}: move peer_port off it")
     return ports

@@ -58,7 +58,7 @@ from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.digest import differences, experiment_digest
 from poscon.shared.model.fault_realization import FaultRealization
 from poscon.shared.model.gains import Design
-from poscon.shared.model.scenario import Scenario
+from poscon.shared.model.scenario import Scenario, agent_name
 from poscon.shared.model.seeded import switching_signal
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
@@ -74,10 +74,6 @@ PROGRESS_PERIOD = 0.2
 """Seconds between two progress reports (``on_progress``)."""
 REPORT_WAIT = 2.0
 """After End, seconds (at most the deadline) to wait for the agents' reports."""
-
-
-def agent_name(a: int) -> str:
-    return "leader" if a == keys.LEADER_ID else f"follower {a}"
 
 
 @dataclass(frozen=True, kw_only=True)

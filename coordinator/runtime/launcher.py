@@ -323,7 +323,9 @@ class Launch:
                     if dead:
                         agent_died_at = time.monotonic()
                 # The clock notices a dead agent (liveliness) and ends the run; if it does not
-                # within the deadline, end it ourselves (its record then says "interrupted")
+                # within the deadline, end it ourselves: SIGTERM, so a clock that still runs writes
+                # its partial record ("interrupted"); a hung one is killed and writes none. The
+                # agents named are those dead when the first death was seen.
                 if agent_died_at is not None and time.monotonic() - agent_died_at > pl.deadline + 3.0:
                     names = ", ".join(f"{n} ({f'signal {-rc}' if rc < 0 else f'exit code {rc}'})" for n, rc in dead)
                     print(f"poscon run: {names} ended and the clock did not end the run within "

@@ -24,6 +24,11 @@ Controller = Literal["state", "output"]
 SwitchingKind = Literal["periodic", "sequence", "random"]
 
 
+def agent_name(a: int) -> str:
+    """How messages and process lists name agent ``a``: ``leader`` (0) or ``follower a``."""
+    return "leader" if a == 0 else f"follower {a}"
+
+
 @dataclass(frozen=True, eq=False)
 class Leader:
     """The leader (agent 0): x0(k+1) = A x0(k), y0(k) = C x0(k)."""

@@ -1,5 +1,5 @@
 """Benchmark: design + check of the paper example, design of N generated followers."""
-import sys, time
+import time
 t0 = time.perf_counter()
 from poscon.shared.theory.checks import run_checks
 from poscon.shared.theory.design import design_scenario, resolve_design

@@ -14,8 +14,10 @@ Zenoh and Python make it. ``--work``:
 
 - ``bare``: the state is a list of 3 floats; a step is a dict lookup, msgpack in and out, one put;
 - ``laws``: the same, plus poscon's own update laws on numpy rows (``laws.follower_emit``,
-  ``consensus_term``, ``follower_advance``, with a 3-state follower's block matrices): the numpy
-  work of a real follower step, without its bookkeeping, codec checks or record rows.
+  ``consensus_term``, ``follower_advance``, with the block matrices of ``paper-repaired``'s
+  largest follower, output feedback): about the numpy work of a real follower step, without its
+  bookkeeping, codec checks or record rows. It is no bound: a real run's smaller generated
+  followers were seen faster than this (N = 100: 45-48 against 39-42 steps/s); ``bare`` is.
 
 Printed per run: steps/s between T/4 and 3T/4 (timed at the router, on agent 0's states), the
 agents' CPU per agent-step and the router's CPU per step over the same steps
