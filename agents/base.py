@@ -184,6 +184,10 @@ class AgentBase:
                                agent=self.name, step=self.last_step)
             if self.end is not None:
                 self._send_report()
+                if self.end.ok and self.rejoining:
+                    print(f"poscon {self.role}: the run ended before {self.name} could rejoin it (--rejoin): "
+                          "its states from the crash on are the clock's held ones", file=sys.stderr)
+                    return EXIT_FAILED
                 if self.end.ok:
                     return EXIT_OK
                 print(f"poscon {self.role}: run aborted by the clock: {self.end.message}", file=sys.stderr)

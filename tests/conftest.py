@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 
 from poscon.shared.model.gains import Design, FollowerGains
 from poscon.shared.model.load import load_scenario
 from poscon.shared.model.scenario import Scenario
+
+# A shell without job control starts a background command (`pytest &`, `nohup ... &`) with SIGINT
+# ignored, and an ignored signal stays ignored across exec: every process the Ctrl-C tests start
+# would then never see its SIGINT. A handler of our own is reset to the default by exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def regulator_lstsq(sc: Scenario, fid: int) -> tuple[np.ndarray, np.ndarray]:

@@ -283,14 +283,18 @@ def proc_argv(pid: int) -> list[str]:
 
 
 @pytest.mark.slow
-def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tmp_path):
+@pytest.mark.parametrize("wait", [5.0, 0.0], ids=["after-the-loss", "before-the-loss"])
+def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tmp_path, wait):
     """An unplanned SIGKILL of follower 3 mid-run under --on-agent-loss continue: the clock
     declares it lost after the deadline and goes on; ``poscon follower --id 3 --rejoin`` started
     by hand brings it back; the run completes, the record marks its absence, and it replays
-    exactly unless a follower counted a revoked state (then the record says so)."""
+    exactly unless a follower counted a revoked state (then the record says so). Started
+    ``wait`` s after the kill: past the deadline (declared lost first), or at once, so that its
+    Ready may reach the clock before the loss is declared. The clock does not rejoin on such a
+    Ready (a known gap, in deploy/RUNTIME.md): follower 3 then stays absent to the end, and the
+    rejoiner says so and exits 1 (it once exited 0, as if it had rejoined)."""
     sc = load_scenario(SC)
     T = 6000  # 20 s at 300 steps/s: room after the kill, the 5 s wait and the rejoiner's start-up
-    # (at T = 3000 a CI run once ended before the rejoin: absent to the end)
     run_id = "K" + uuid.uuid4().hex[:10]
     out = tmp_path / "run"
     p = subprocess.Popen(CLI + ["run", SC, "--steps", str(T), "--rate", "300", "--on-agent-loss", "continue",
@@ -307,7 +311,7 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
         clock = next(a for a in argv.values() if "clock" in a)
         endpoint = clock[clock.index("--listen") + 1]
         os.kill(victim, signal.SIGKILL)
-        time.sleep(5.0)  # past the deadline: declared lost
+        time.sleep(wait)  # 5 s: past the deadline (4 s), declared lost; 0: not yet
         back = subprocess.run(CLI + ["follower", SC, "--id", "3", "--rejoin", "--design", str(out / "design.json"),
                                      "--steps", str(T), "--run-id", run_id, "--connect", endpoint, "--deadline", "4"],
                               capture_output=True, text=True, timeout=90)
@@ -317,10 +321,15 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
             p.kill()
         assert wait_gone(run_id, 10) == []
     assert p.returncode == 0, stderr
-    assert back is not None and back.returncode == 0, back.stderr
+    assert back is not None
     traj = load_trajectory(out)
     absent = traj.arrays()["fault_absent"].tolist()
-    assert len(absent) == 1 and absent[0][0] == 3 and 0 < absent[0][1] < absent[0][2] < T, absent
+    assert len(absent) == 1 and absent[0][0] == 3 and 0 < absent[0][1] < absent[0][2] <= T, absent
+    if absent[0][2] < T:  # back before the end
+        assert back.returncode == 0, back.stderr
+    else:  # its Ready came before the loss was declared: it says it did not rejoin
+        assert wait == 0.0, (absent, back.stderr)
+        assert back.returncode == 1 and "the run ended before follower 3 could rejoin it" in back.stderr, back.stderr
     s = summary(out)
     if s["dropped"]["total"].get("revoked", 0) == 0:
         assert_replay_exact(out, sc)

@@ -134,10 +134,13 @@ class Absences:
                 continue
             lost = ex == start and b == self.T
             if lost:
-                b = span[2] = upto + 1
-                self.gone.discard(a)
+                b = upto + 1
+            # nothing changes until it can rejoin: a Ready that came before its loss was declared
+            # (or before the step of the loss completed) is tried again at the next step
             if b < self.T and last_complete >= start and a in self.held:
-                span[3] = 1
+                span[2], span[3] = b, 1
+                if lost:
+                    self.gone.discard(a)
                 self.rejoin_ready.discard(a)
                 return b, lost
         return None

@@ -228,6 +228,7 @@ class Clock:
                 self._maybe_start()
             else:
                 self.present.discard(who)
+                self.waits.pop(who, None)  # whom a process that ended said it waits for: moot now
                 if (self.on_loss == "continue" and who != keys.LEADER_ID) or self.away.away(who, self.last_complete):
                     return  # its crash: the plan excuses it
                 if not self.done:
@@ -402,7 +403,9 @@ class Clock:
         m = codec.decode_or_drop(self.drops, codec.decode_record_block, payload, self.shapes, self.run_id, fid)
         if m is not None:
             with self.lock:
-                if m.wait is not None:
+                if m.wait is not None and fid in self.present:
+                    # (a report that arrives after its sender's token went is that of a process
+                    # that ended: it waits for nothing any more, and is silent)
                     self.waits[fid] = m.wait
                 if m.lost and self.error is None and self._fresh(fid, m.first, len(m.rows)):
                     # before the rows: a step's losses are in the record before the step completes
