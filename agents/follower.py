@@ -179,6 +179,8 @@ class FollowerAgent(AgentBase):
             for box in (self.inbox, self.lead):
                 for s in [s for s in box if s < m.step - self.keep]:
                     del box[s]
+            for s in [s for s in self.heard if s < m.step - HEARD_STEPS]:
+                del self.heard[s]
             self._forget_sigma(m.step - MAX_WINDOW)
             self.rejoining = False
             self._pump()
@@ -208,7 +210,7 @@ class FollowerAgent(AgentBase):
                 return
             took = False
             for s, row in zip(b.steps, b.x0):
-                if s > self.k + self.window:
+                if s > (self.upto if self.rejoining else self.k) + self.window:
                     self.drops.add("wrong_step")  # beyond any grant: the leader never sends that far
                     return
                 if self.k - self.keep <= s < self.T and s not in self.lead:
@@ -238,7 +240,9 @@ class FollowerAgent(AgentBase):
         if self.lost_at and s < self.k and j in self.lost_at.get(s, ()):
             self.drops.add("late")  # we went on without it (--link-timeout)
             return False
-        if s >= self.T or s > self.k + self.window:
+        # a rejoiner is not stepping yet (k = 0): it keeps the states of the steps granted, one
+        # of which the clock's Rejoin names (a neighbour's may come in before the Rejoin does)
+        if s >= self.T or s > (self.upto if self.rejoining else self.k) + self.window:
             self.drops.add("wrong_step")
             return False
         q = self.sigma.get(s)
@@ -334,8 +338,8 @@ class FollowerAgent(AgentBase):
     def _pump(self) -> None:
         """Publish and advance as far as grants and received states allow; flush the record rows
         when enough have gathered or when waiting for a grant. Caller holds the lock."""
-        if self.dying is not None:
-            return
+        if self.dying is not None or self.rejoining:
+            return  # dying: nothing more; rejoining: not stepping before the Rejoin says where
         while True:
             k = self.k
             if not self.published:
@@ -521,6 +525,10 @@ class FollowerAgent(AgentBase):
         the rows held and whom the step waits for (the clock's diagnosis of a stalled step names
         the links that do not deliver)."""
         with self.lock:
+            if self.rejoining:  # waiting for the Rejoin: the states of the last MAX_WINDOW steps
+                for box in (self.inbox, self.lead, self.heard):
+                    for s in [s for s in box if s < self.upto - MAX_WINDOW]:
+                        del box[s]
             if self.blocked is not None:
                 self._give_up(self.time.monotonic())
             stuck = self.flushed_at == self.k

@@ -324,7 +324,7 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
     assert back is not None
     traj = load_trajectory(out)
     absent = traj.arrays()["fault_absent"].tolist()
-    assert len(absent) == 1 and absent[0][0] == 3 and 0 < absent[0][1] < absent[0][2] <= T, absent
+    assert len(absent) == 1 and absent[0][0] == 3 and 0 < absent[0][1] < absent[0][2] <= T, (absent, back.stderr)
     if absent[0][2] < T:  # back before the end
         assert back.returncode == 0, back.stderr
     else:  # its Ready came before the loss was declared: it says it did not rejoin
