@@ -135,8 +135,8 @@ class Absences:
             lost = ex == start and b == self.T
             if lost:
                 b = upto + 1
-            # nothing changes until it can rejoin: a Ready that came before its loss was declared
-            # (or before the step of the loss completed) is tried again at the next step
+            # nothing changes until it can rejoin: a call that returns None leaves the span as it
+            # was (it used to move the span's end, and ``cap`` then held every later grant back)
             if b < self.T and last_complete >= start and a in self.held:
                 span[2], span[3] = b, 1
                 if lost:
