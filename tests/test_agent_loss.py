@@ -27,8 +27,8 @@ from poscon.shared.record.rows import Shapes
 from poscon.shared.record.trajectory import load_trajectory
 from poscon.shared.sim.simulator import simulate
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import VERSION
-from tests.memory_run import MemoryRun, assert_prefix_of
+from poscon.shared.wire.messages import VERSION, Ready
+from tests.memory_run import RID, MemoryRun, assert_prefix_of
 from tests.test_protocol import hand_design
 from tests.test_runtime import CLI, assert_same_record, launch, run_processes, summary, wait_gone
 
@@ -161,6 +161,27 @@ def test_a_state_used_before_its_sender_was_declared_lost_is_counted_revoked():
     assert run.clock.error is None and run.clock.last_complete == 120
     assert run.trajectory().arrays()["fault_absent"].tolist() == [[2, 50, 120]]
     assert sum(d.get("revoked", 0) for d in run.dropped().values()) >= 1, run.dropped()
+
+
+def test_a_rejoin_ready_that_comes_before_its_token_is_taken_when_the_token_comes():
+    """A rejoiner's Ready and its liveliness token travel apart; a fast restart's Ready can come
+    first (seen with forked restarts: the run then waited at the resume step until it gave up).
+    The clock keeps that Ready and tries the rejoin once the token is seen."""
+    sc = load_scenario(SC)
+    design = hand_design(sc, 0.2)
+    run = MemoryRun(sc, design, T=120, window=4, on_agent_loss="continue")
+    clock = run.clock
+    clock.started = True  # mid-run: follower 2 was lost, everyone else is present
+    clock.present = {a for a in clock.agents if a != 2}
+    tried: list[int] = []
+    clock.away.rejoin = lambda a, last_complete, upto: tried.append(a)  # records the attempt, rejoins nobody
+    ready = Ready(run_id=RID, sender=2, pid=1, digest=clock._expected_digest(2), rejoin=True)
+    clock._on_ready(keys.ready(RID, 2), codec.encode(ready))
+    assert clock.error is None and 2 in clock.away.rejoin_ready and tried == []  # no token yet: waits
+    clock._on_alive(keys.alive_agent(RID, 2), True)
+    assert tried == [2]
+    clock._on_alive(keys.alive_agent(RID, 3), True)  # another agent's token: no attempt for it
+    assert tried == [2]
 
 
 def test_the_leader_lost_stops_the_run_even_under_continue():

@@ -321,10 +321,13 @@ def test_replay_from_the_run_directory_is_bit_for_bit(tmp_path):
     head = faults_from_run_dir(tmp_path, sc2, sig[:33])
     short = simulate(sc2, d2, 33, faults=head)
     assert_array_equal(short.followers[3].w, traj.followers[3].w[:34])
-    with pytest.raises(ScenarioError, match="recorded 80 steps"):
+    as_run = str(tmp_path / "scenario.toml")  # both errors point at the scenario as run
+    with pytest.raises(ScenarioError, match="recorded 80 steps") as e:
         faults_from_run_dir(tmp_path, sc2, np.zeros(81, np.int64))
-    with pytest.raises(ScenarioError, match="not the same switching signal"):
+    assert as_run in str(e.value) and "--steps 80" in str(e.value)
+    with pytest.raises(ScenarioError, match="not the same switching signal") as e:
         faults_from_run_dir(tmp_path, sc2, (sig + 1) % len(sc2.graphs))
+    assert as_run in str(e.value)
 
 
 def test_a_run_without_faults_replays_with_none(tmp_path, paper):

@@ -225,6 +225,8 @@ class Clock:
         with self.lock:
             if alive:
                 self.present.add(who)
+                if who in self.away.rejoin_ready:
+                    self._maybe_rejoin(who)  # its rejoin Ready came before its token
                 self._maybe_start()
             else:
                 self.present.discard(who)

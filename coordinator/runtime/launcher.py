@@ -8,7 +8,9 @@ distributed run on this machine.
 2. starts the clock (listening on a fresh Unix socket in a private directory, ``--transport
    unix``, the default on Linux, or on a free loopback port, ``--transport tcp``, retried on
    another if that one is taken meanwhile), waits for it to listen, then the leader and every
-   follower, each a separate OS process (``subprocess``, never fork) in one process group, each
+   follower, each a separate OS process (``subprocess``; with ``--spawn fork``, the default beyond
+   20 followers, forked by one process that imported their modules once and never opened a
+   session) in one process group, each
    with the same ``--sched`` (SCHED_BATCH by default) and ``--pin-threads`` (on by default);
 3. shows progress, waits for the end, prints the summary, exits with the clock's status.
 
@@ -57,6 +59,7 @@ from poscon.shared.wire.messages import STARTUP_TIMEOUT
 
 if TYPE_CHECKING:  # the run's modules load numpy: imported when a run is planned, so --help is instant
     from poscon.coordinator.runtime.clock import ClockOptions
+    from poscon.coordinator.runtime.forked import ForkServerClient
     from poscon.shared.model.faults import FaultPlan
     from poscon.shared.model.scenario import Scenario
 
@@ -100,6 +103,9 @@ class RunPlan:
     """The run's plan (given or the scenario's): the crashes and freezes the followers carry out."""
     link_timeout: float | None = None
     """``--link-timeout``: seconds a follower waits for a neighbour state before it goes on without."""
+    fork_server: bool = False
+    """``--spawn fork`` (or ``auto`` beyond ``AUTO_PEER_MAX`` followers): the agents are forked by
+    one process that imported their modules once (``poscon.agents.forkserver``), not exec'd."""
 
     @property
     def run_id(self) -> str:
@@ -145,6 +151,8 @@ class Launch:
         self.crashers = crashers(plan.fault_plan, plan.steps)
         """The followers the plan crashes: their SIGKILL is no failure."""
         self.endpoint: str | None = None
+        self.forks: ForkServerClient | None = None
+        """The fork server of ``--spawn fork``, started with the first agent."""
 
     def _endpoint(self, name: str) -> str:
         """A fresh listening endpoint for process ``name``."""
@@ -161,20 +169,39 @@ class Launch:
         return f"{'tls' if self.plan.transport == 'tls' else 'tcp'}/127.0.0.1:{_free_port()}"
 
     def cleanup(self) -> None:
+        if self.forks is not None:
+            self.forks.close()
         if self.sock_dir is not None:
             shutil.rmtree(self.sock_dir, ignore_errors=True)
 
     # -- start ---------------------------------------------------------------------------------
 
     def _spawn(self, name: str, argv: list[str], stdout: int | IO = subprocess.DEVNULL) -> subprocess.Popen:
+        # With --spawn fork the agents' first start is forked. A planned restart is exec'd, as
+        # without it: forked, a rejoiner is up within milliseconds of its crash, which showed (peer
+        # mode, 2 of 4 runs) that a neighbour may publish the resume step's state before it knows
+        # the rejoiner's subscriber (deploy/RUNTIME.md, "Rejoin"); an exec'd one starts ~0.5 s later.
+        if self.plan.fork_server and name != "clock" and name not in self.procs:
+            if self.forks is None:
+                from poscon.coordinator.runtime.forked import ForkServerClient
+
+                self.forks = ForkServerClient(lambda cmd: self._popen(cmd, subprocess.PIPE, subprocess.PIPE),
+                                             self.plan.run_id)
+            p = self.forks.spawn(name, argv)
+        else:
+            p = self._popen(self.py + argv, stdout, subprocess.DEVNULL)
+        self.procs[name] = p
+        return p
+
+    def _popen(self, cmd: list[str], stdout: int | IO, stdin: int) -> subprocess.Popen:
+        """A child in the run's process group (the first one makes it), with a parent-death signal."""
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        p = subprocess.Popen(self.py + argv, stdout=stdout, stdin=subprocess.DEVNULL, env=env,
+        p = subprocess.Popen(cmd, stdout=stdout, stdin=stdin, env=env,
                              process_group=0 if self.pgid is None else self.pgid, preexec_fn=_pdeathsig,
                              close_fds=True)
         if self.pgid is None:
             self.pgid = p.pid
-        self.procs[name] = p
         return p
 
     def _common(self, **network: object) -> list[str]:
@@ -405,6 +432,11 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--link-timeout", type=float, default=None, metavar="S",
                    help="a follower goes on without a neighbour state that has not come S seconds after it "
                         "could use it (recorded as a dropped link; replay with simulate --faults-from)")
+    p.add_argument("--spawn", choices=("auto", "exec", "fork"), default="auto",
+                   help="how the leader and the followers start: exec (each its own interpreter), fork "
+                        "(forked by one process that imported their modules once: start-up 3x shorter "
+                        "and memory per follower 2x smaller at N = 100; ps -o comm names each agent), "
+                        f"auto (default): exec up to {AUTO_PEER_MAX} followers, fork beyond")
     p.add_argument("--run-id", default=None, help="run id (default: a fresh unique one)")
     p.add_argument("--startup-timeout", type=float, default=STARTUP_TIMEOUT, metavar="S",
                    help=f"seconds to wait for every agent to be present (default {STARTUP_TIMEOUT:g})")
@@ -446,7 +478,7 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
                    seed=args.seed, pacing=pacing, runtime=runtime, mode=mode, rerun_argv=tuple(rerun_argv(args)),
                    quiet=args.quiet, transport=transport,
                    faults=None if args.faults is None else args.faults.resolve(),
-                   delays=delays, fault_plan=faults, link_timeout=args.link_timeout)
+                   delays=delays, fault_plan=faults, link_timeout=args.link_timeout, fork_server=args.spawn == "fork" or (args.spawn == "auto" and sc.N > AUTO_PEER_MAX))
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:

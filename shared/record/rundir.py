@@ -122,12 +122,15 @@ def faults_from_run_dir(run_dir: str | Path, sc: Scenario, sigma: np.ndarray) ->
     T, K = len(sigma), len(run_sigma)
     if T > K:
         raise ScenarioError(str(path), f"the run recorded {K} steps: a replay of its faults runs at most {K} "
-                                       f"(asked for {T}; --steps {K})")
+                                       f"(asked for {T}; --steps {K}, or replay {Path(run_dir) / 'scenario.toml'}, "
+                                       "the scenario as run)")
     bad = np.flatnonzero(np.asarray(run_sigma[:T]) != sigma)
     if len(bad):
         k = int(bad[0])
         raise ScenarioError(f"{path}: sigma", f"the run used graph {int(run_sigma[k])} at step {k}, this replay "
-                                              f"graph {int(sigma[k])}: not the same switching signal")
+                                              f"graph {int(sigma[k])}: not the same switching signal (another "
+                                              f"seed or scenario? {Path(run_dir) / 'scenario.toml'} is the "
+                                              "scenario as run, with its steps and seed)")
     full = realization_from_arrays(arrays or {}, sc, run_sigma, source=str(path))  # checked whole first
     return realization_from_arrays(cut_record(full.arrays(), T), sc, sigma, source=str(path))
 

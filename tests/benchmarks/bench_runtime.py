@@ -77,16 +77,25 @@ measures when done often."""
 
 
 def follower_pids(run_id: str) -> list[int]:
-    pids = []
+    """The follower processes of run ``run_id``: by their command line (``poscon follower ...
+    --run-id ID``), or, forked (``--spawn fork``), as the children named ``follower N`` of the
+    run's fork server (``poscon.agents.forkserver --run-id ID``)."""
+    pids, servers, named = [], set(), []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
             try:
                 cmd = (d / "cmdline").read_bytes().split(b"\0")
-            except OSError:
+                comm = (d / "comm").read_text().strip()
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError):
                 continue
             if run_id.encode() in cmd and b"follower" in cmd:
                 pids.append(int(d.name))
-    return pids
+            elif run_id.encode() in cmd and b"poscon.agents.forkserver" in cmd:
+                servers.add(int(d.name))
+            if comm.startswith("follower "):
+                named.append((int(d.name), ppid))
+    return pids + [pid for pid, ppid in named if ppid in servers]
 
 
 def peak_rss(pid: int) -> float | None:

@@ -4,10 +4,12 @@
     python tests/benchmarks/bench_scale.py                    # N = 100, T = 2000, 1 run
     python tests/benchmarks/bench_scale.py --ns 50,100 --reps 3 --helics
     python tests/benchmarks/bench_scale.py --routers clock,process --reps 2   # interleaved
+    python tests/benchmarks/bench_scale.py --routers clock,clock-fork --reps 3  # exec against fork server
 
 Each run is started as a user would start it, with ``--rerun off``: ``--routers clock`` (the
-default) is ``poscon run SCENARIO --mode router`` (the clock routes; ``--transport`` unix, the
-default, or tcp); ``process`` is ``poscon launch`` of a one-host placement with ``router =
+default) is ``poscon run SCENARIO --mode router --spawn exec`` (the clock routes; ``--transport`` unix, the
+default, or tcp); ``clock-fork`` the same with ``--spawn fork`` (the agents forked by one
+preloaded process); ``process`` is ``poscon launch`` of a one-host placement with ``router =
 "process"`` (a router process of its own; a placement's links are TCP). With several, the
 repetitions are interleaved. Figures, against issue 13's targets:
 
@@ -86,11 +88,12 @@ def _free_port() -> int:
 
 
 def run_argv(router: str, scenario: str, steps: int, out: Path, run_id: str, transport: str) -> list[str]:
-    """The command line of one run with ``router`` (clock: ``poscon run``; process: ``poscon launch``)."""
+    """The command line of one run with ``router`` (clock: ``poscon run``; clock-fork: ``poscon
+    run --spawn fork``; process: ``poscon launch``)."""
     cli = [sys.executable, "-m", "poscon.coordinator.cli"]
-    if router == "clock":
+    if router in ("clock", "clock-fork"):
         return cli + ["run", scenario, "--steps", str(steps), "--out", str(out), "--run-id", run_id, "--rerun", "off",
-                      "--mode", "router", "--transport", transport]
+                      "--mode", "router", "--transport", transport, "--spawn", "fork" if router == "clock-fork" else "exec"]
     placement = out.parent / f"{run_id}.toml"
     placement.write_text(PLACEMENT.format(scenario=scenario, steps=steps, out=out, run_id=run_id, port=_free_port()))
     return cli + ["launch", str(placement), "--rerun", "off"]
@@ -199,8 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ns", default="100", help="follower counts (default 100)")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--reps", type=int, default=1)
-    ap.add_argument("--routers", default="clock", help="clock (poscon run --mode router), process (poscon "
-                    "launch, router = \"process\"), or both, comma-separated: interleaved (default clock)")
+    ap.add_argument("--routers", default="clock", help="clock (poscon run --mode router), clock-fork (the same "
+                    "with --spawn fork), process (poscon launch, router = \"process\"), or several, "
+                    "comma-separated: interleaved (default clock)")
     ap.add_argument("--transport", choices=("unix", "tcp"), default="unix", help="links of the clock-router runs")
     ap.add_argument("--helics", action="store_true", help="also run HELICS (tcp core) at the same N")
     ap.add_argument("--helics-steps", type=int, default=300)

@@ -4,6 +4,7 @@ next to no code of their own (a script, not a test).
 
     python tests/benchmarks/bench_zenoh_floor.py --ns 20,100 --steps 3000
     python tests/benchmarks/bench_zenoh_floor.py --ns 100 --work bare,laws --transport tcp
+    python tests/benchmarks/bench_zenoh_floor.py --ns 100 --work bare --spawn exec,fork --reps 3
 
 Each of N agent processes is a Zenoh client of one router (this script's own session, as the
 clock is in ``poscon run --mode router``), hears agents i - 1 and i + 1 (a ring: 2 in-neighbours,
@@ -22,8 +23,11 @@ Zenoh and Python make it. ``--work``:
 Printed per run: steps/s between T/4 and 3T/4 (timed at the router, on agent 0's states), the
 agents' CPU per agent-step and the router's CPU per step over the same steps
 (``time.process_time`` of each process at T/4 and 3T/4). A real run (``bench_scale.py``) cannot
-be faster than ``bare`` at the same N. Every agent is killed if the script fails or is
-interrupted.
+be faster than ``bare`` at the same N and with the same ``--spawn``: ``exec`` starts each agent
+as its own interpreter, ``fork`` forks them all from one process that imported zenoh and msgpack
+once (``poscon run --spawn fork``'s way), so that they share those pages. Every agent is killed
+if the script fails or is interrupted (forked ones by their parent-death signal, when their
+parent is).
 """
 
 from __future__ import annotations
@@ -129,7 +133,8 @@ def agent(i: int, n: int, steps: int, endpoint: str, work: str, design_file: str
             with lock:
                 pub.put(msgpack.packb((0, wire())))
             done.wait(1800)
-        print(json.dumps({"cpu": [cpu.get(m, 0.0) for m in marks]}), flush=True)
+        # one write of one short line: atomic on a pipe that forked agents share
+        os.write(1, (json.dumps({"cpu": [cpu.get(m, 0.0) for m in marks]}) + "\n").encode())
         time.sleep(0.5)  # our last states reach the neighbours before we leave
     finally:
         for o in reversed(owned):
@@ -137,7 +142,42 @@ def agent(i: int, n: int, steps: int, endpoint: str, work: str, design_file: str
         s.close()
 
 
-def one_run(n: int, steps: int, work: str, transport: str, folder: str) -> dict[str, float]:
+def fork_agents(n: int, steps: int, endpoint: str, work: str, design_file: str) -> None:
+    """``--spawn fork``: import what the agents use once, then fork the n agents (as ``poscon run
+    --spawn fork`` does with its fork server) and wait for them."""
+    import gc
+
+    import msgpack  # noqa: F401
+    import zenoh  # noqa: F401
+
+    if work == "laws":
+        import numpy  # noqa: F401
+
+        import poscon.shared.model.gains  # noqa: F401
+        import poscon.shared.model.load  # noqa: F401
+        import poscon.shared.sim.laws  # noqa: F401
+    gc.collect()
+    gc.freeze()
+    pids = []
+    for i in range(n):
+        pid = os.fork()
+        if pid == 0:
+            code = 1
+            try:
+                import ctypes
+                import signal
+
+                ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: killed with its parent
+                agent(i, n, steps, endpoint, work, design_file)
+                code = 0
+            finally:
+                os._exit(code)
+        pids.append(pid)
+    for pid in pids:
+        os.waitpid(pid, 0)
+
+
+def one_run(n: int, steps: int, work: str, transport: str, folder: str, spawn: str = "exec") -> dict[str, float]:
     import zenoh
 
     if transport == "unix":
@@ -166,9 +206,13 @@ def one_run(n: int, steps: int, work: str, transport: str, folder: str) -> dict[
     sub0 = s.declare_subscriber("floor/obs/0", on0)
     procs: list[subprocess.Popen] = []
     try:
-        procs = [subprocess.Popen([sys.executable, __file__, "--agent", str(i), str(n), str(steps), endpoint, work,
-                                   os.path.join(folder, "design.json")], stdout=subprocess.PIPE, text=True)
-                 for i in range(n)]
+        design = os.path.join(folder, "design.json")
+        if spawn == "fork":  # one process forks them all; each prints its line on the shared pipe
+            procs = [subprocess.Popen([sys.executable, __file__, "--fork-agents", str(n), str(steps), endpoint, work,
+                                       design], stdout=subprocess.PIPE, text=True)]
+        else:
+            procs = [subprocess.Popen([sys.executable, __file__, "--agent", str(i), str(n), str(steps), endpoint, work,
+                                       design], stdout=subprocess.PIPE, text=True) for i in range(n)]
         end = time.monotonic() + 600
         while len(seen) < n:
             if time.monotonic() > end or any(p.poll() is not None for p in procs):
@@ -176,7 +220,8 @@ def one_run(n: int, steps: int, work: str, transport: str, folder: str) -> dict[
             time.sleep(0.05)
         time.sleep(1.0)  # every subscriber known at the router before the first state
         s.put("floor/go", b"")
-        cpus = [json.loads(p.communicate(timeout=1800)[0].splitlines()[-1])["cpu"] for p in procs]
+        said = [p.communicate(timeout=1800)[0] for p in procs]
+        cpus = [json.loads(line)["cpu"] for out in said for line in out.splitlines()[-n:] if line.startswith("{")]
     finally:
         for p in procs:
             if p.poll() is None:
@@ -198,12 +243,18 @@ def main(argv: list[str] | None = None) -> int:
         i, n, steps, endpoint, work, design_file = sys.argv[2:8]
         agent(int(i), int(n), int(steps), endpoint, work, design_file)
         return 0
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--fork-agents":
+        n, steps, endpoint, work, design_file = sys.argv[2:7]
+        fork_agents(int(n), int(steps), endpoint, work, design_file)
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ns", default="20,100", help="comma-separated agent counts")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--work", default="bare,laws", help="comma-separated: bare, laws")
     ap.add_argument("--transport", choices=("unix", "tcp"), default="unix")
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--spawn", default="exec", help="comma-separated: exec (each agent its own interpreter), "
+                    "fork (forked by one process that imported zenoh and msgpack once); interleaved")
     a = ap.parse_args(argv)
     print(f"# zenoh floor  transport={a.transport}  T={a.steps}  python {sys.version.split()[0]}  "
           f"load {os.getloadavg()[0]:.1f}")
@@ -219,9 +270,11 @@ def main(argv: list[str] | None = None) -> int:
         for n in (int(v) for v in a.ns.split(",")):
             for work in a.work.split(","):
                 for _ in range(a.reps):
-                    r = one_run(n, a.steps, work, a.transport, folder)
-                    print(f"N={n:<4} work={work:<5} {r['rate']:7.0f} steps/s   agent CPU {r['agent_us']:5.0f} us "
-                          f"per agent-step   router CPU {r['router_us']:6.0f} us per step", flush=True)
+                    for spawn in a.spawn.split(","):
+                        r = one_run(n, a.steps, work, a.transport, folder, spawn)
+                        print(f"N={n:<4} work={work:<5} spawn={spawn:<4} {r['rate']:7.0f} steps/s   agent CPU "
+                              f"{r['agent_us']:5.0f} us per agent-step   router CPU {r['router_us']:6.0f} us per step",
+                              flush=True)
     return 0
 
 
