@@ -44,8 +44,8 @@ class ForkServerClient:
         if first is None or "ready" not in first:
             self.proc.kill()
             self.proc.wait()
-            raise RunError("the fork server did not start (see its message above); "
-                           "run with --spawn exec", agent="fork server", step=-1)
+            raise RunError(f"the fork server did not start within {READY_TIMEOUT_S:g} s (its message, if it "
+                           "said one, is above); run with --spawn exec", agent="fork server", step=-1)
         self.reader = threading.Thread(target=self._read, name="forkserver-reader", daemon=True)
         self.reader.start()
 

@@ -59,7 +59,7 @@ from poscon.shared.wire.messages import STARTUP_TIMEOUT
 
 if TYPE_CHECKING:  # the run's modules load numpy: imported when a run is planned, so --help is instant
     from poscon.coordinator.runtime.clock import ClockOptions
-    from poscon.coordinator.runtime.forked import ForkServerClient
+    from poscon.coordinator.runtime.forked import ForkedProcess, ForkServerClient
     from poscon.shared.model.faults import FaultPlan
     from poscon.shared.model.scenario import Scenario
 
@@ -138,7 +138,8 @@ class Launch:
 
     def __init__(self, plan: RunPlan) -> None:
         self.plan = plan
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen | ForkedProcess] = {}
+        """name -> its process: a child of ours, or one the fork server forked (``--spawn fork``)."""
         self.pgid: int | None = None
         self.stop_signal: int | None = None
         self.t0 = time.time()
@@ -176,11 +177,12 @@ class Launch:
 
     # -- start ---------------------------------------------------------------------------------
 
-    def _spawn(self, name: str, argv: list[str], stdout: int | IO = subprocess.DEVNULL) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: list[str],
+               stdout: int | IO = subprocess.DEVNULL) -> "subprocess.Popen | ForkedProcess":
         # With --spawn fork the agents' first start is forked. A planned restart is exec'd, as
         # without it: forked, a rejoiner is up within milliseconds of its crash, which showed (peer
         # mode, 2 of 4 runs) that a neighbour may publish the resume step's state before it knows
-        # the rejoiner's subscriber (deploy/RUNTIME.md, "Rejoin"); an exec'd one starts ~0.5 s later.
+        # the rejoiner's subscriber (deploy/RUNTIME.md, "Forked agents"); an exec'd one starts ~0.5 s later.
         if self.plan.fork_server and name != "clock" and name not in self.procs:
             if self.forks is None:
                 from poscon.coordinator.runtime.forked import ForkServerClient
@@ -478,7 +480,8 @@ def plan_from_args(args: argparse.Namespace) -> RunPlan:
                    seed=args.seed, pacing=pacing, runtime=runtime, mode=mode, rerun_argv=tuple(rerun_argv(args)),
                    quiet=args.quiet, transport=transport,
                    faults=None if args.faults is None else args.faults.resolve(),
-                   delays=delays, fault_plan=faults, link_timeout=args.link_timeout, fork_server=args.spawn == "fork" or (args.spawn == "auto" and sc.N > AUTO_PEER_MAX))
+                   delays=delays, fault_plan=faults, link_timeout=args.link_timeout,
+                   fork_server=args.spawn == "fork" or (args.spawn == "auto" and sc.N > AUTO_PEER_MAX))
 
 
 def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
