@@ -187,3 +187,27 @@ def test_ctrl_c_of_a_forked_run_leaves_no_process_behind(tmp_path):
             p.kill()
         for pid in run_processes(run_id):
             os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("spawn", ["exec", "fork"])
+def test_a_launcher_killed_outright_leaves_no_process_behind(tmp_path, spawn):
+    """SIGKILL of ``poscon run`` itself (no clean-up of its own runs): its exec'd children get
+    SIGTERM by their parent-death signal; forked agents are ended by the fork server, whose
+    requests pipe closes with the launcher."""
+    run_id = "D" + uuid.uuid4().hex[:10]
+    p = subprocess.Popen(CLI + ["run", "paper", "--steps", "1000000", "--spawn", spawn, "--out", str(tmp_path / "run"),
+                                "--run-id", run_id, "--rerun", "off"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:
+            if line.startswith("step "):
+                break
+        assert len(run_processes(run_id)) >= 7, "the run did not start"
+        p.kill()
+        p.wait(timeout=10)
+        left = wait_gone(run_id, 15)
+        assert left == [], f"left behind: {left}"
+    finally:
+        p.stderr.close()
+        for pid in run_processes(run_id):
+            os.kill(pid, signal.SIGKILL)
