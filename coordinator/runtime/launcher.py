@@ -503,7 +503,8 @@ def print_summary(plan: RunPlan, t0: float, rc: int) -> None:
     if step0:
         lines.append(f"  startup   {step0 - t0:.2f} s from launch to step 0")
     d = (s.get("dropped") or {}).get("total") or {}
-    lines.append("  dropped   " + (", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"))
+    # messages let go at their receivers, by reason: not the plan's link-steps ("faults:" below)
+    lines.append("  messages  dropped: " + (", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"))
     if "error" in s:
         lines.append(f"  error     {s['error']['message']}")
     if "followers" in s:  # the same table as `poscon simulate`
