@@ -3,6 +3,9 @@
     declare subscribers -> declare token alive/agent/I -> see the tokens of the clock and of every
     agent we exchange with -> put Ready -> (clock: everyone ready) Grant ... End -> put Report -> exit
 
+    and, whenever the token of a follower we exchange with appears after our Ready (it was
+    restarted): put Seen naming it
+
 A token seen implies the subscribers declared before it are known on that link, so nothing
 published after Ready is lost to a late subscriber. Every callback runs under ``self.lock``, on
 the transport's thread that received the message; the main thread only waits (``wait``) for the
@@ -20,7 +23,7 @@ from poscon.shared.errors import ProtocolError, RunError
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
 from poscon.shared.transport.base import Bus
 from poscon.shared.wire import codec, keys
-from poscon.shared.wire.messages import (AGENT_STARTUP_TIMEOUT, MAX_WINDOW, Drops, End, Grant, Ready, Report,
+from poscon.shared.wire.messages import (AGENT_STARTUP_TIMEOUT, MAX_WINDOW, Drops, End, Grant, Ready, Report, Seen,
                                          clock_silence_limit)
 
 WAIT_PERIOD = 0.25
@@ -91,6 +94,7 @@ class AgentBase:
         self.bus.subscribe(keys.grant(rid), self._on_grant)
         self.bus.subscribe(keys.end(rid), self._on_end)
         self.ready_pub = self.bus.publisher(keys.ready(rid, self.agent_id))
+        self.seen_pub = self.bus.publisher(keys.seen(rid, self.agent_id))
         self.report_pub = self.bus.publisher(keys.report(rid, self.agent_id))
         self.bus.token(keys.alive_agent(rid, self.agent_id))
         self.bus.watch(keys.alive_sub(rid), self._on_alive)
@@ -115,6 +119,10 @@ class AgentBase:
                     self.wake.set()  # the clock may be gone: the main loop decides
             elif alive:
                 self.present.add(who)
+                if self.ready_sent and who != keys.LEADER_ID and who in self.peers:
+                    # a follower's token after our Ready: a restarted one. Seeing it, we know its
+                    # subscribers; the clock resumes it only once all it hears from say so
+                    self.seen_pub.put(codec.encode(Seen(run_id=self.run_id, sender=self.agent_id, agent=who)))
             else:
                 self.present.discard(who)
             if not self.ready_sent and self.clock_present and self.peers <= self.present:

@@ -47,7 +47,7 @@ from poscon.shared.model.scenario import Scenario, agent_name
 from poscon.shared.record.rows import Shapes
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import (MAX_STEPS, MAX_WINDOW, VERSION, End, Grant, LeaderBlock, ObserverState,
-                                         Ready, RecordBlock, Rejoin, Report)
+                                         Ready, RecordBlock, Rejoin, Report, Seen)
 
 Expect = Mapping[str, tuple[str | None, int]]
 """listener role ("clock", "leader", "follower") -> (reason it counts, or None: none; times)."""
@@ -72,7 +72,7 @@ class Target:
     """One key of the run and who listens to it."""
 
     kind: str
-    """obs, leader, record, grant, end, ready, report, rejoin."""
+    """obs, leader, record, grant, end, ready, seen, report, rejoin."""
     key: str
     agent: int | None = None
     graph: int | None = None
@@ -86,7 +86,8 @@ def role(listener: str) -> str:
 
 def targets(sc: Scenario, run_id: str) -> tuple[Target, ...]:
     """Every key of the run (obs/I/P of every follower and graph, leader, record/I, ctl/grant,
-    ctl/end, ready/I and report/I of every agent and of STRANGER, ctl/rejoin/I), with its listeners."""
+    ctl/end, ready/I, seen/I and report/I of every agent and of STRANGER, ctl/rejoin/I), with its
+    listeners."""
     fol = [agent_name(i) for i in sc.ids]
     agents = (agent_name(keys.LEADER_ID), *fol)
     out = [Target("obs", keys.observer(run_id, j, p), j, p, tuple(agent_name(i) for i in sorted(out_neighbours(g, j))))
@@ -95,7 +96,7 @@ def targets(sc: Scenario, run_id: str) -> tuple[Target, ...]:
     out.append(Target("leader", keys.leader(run_id), listeners=("clock", *hear)))
     out += [Target("record", keys.record(run_id, i), i, listeners=("clock",)) for i in sc.ids]
     out += [Target("grant", keys.grant(run_id), listeners=agents), Target("end", keys.end(run_id), listeners=agents)]
-    for kind, make in (("ready", keys.ready), ("report", keys.report)):
+    for kind, make in (("ready", keys.ready), ("seen", keys.seen), ("report", keys.report)):
         out += [Target(kind, make(run_id, a), a, listeners=("clock",)) for a in (keys.LEADER_ID, *sc.ids, STRANGER)]
     # a follower listens to its ctl/rejoin/I only when restarted with --rejoin: no listener here
     out += [Target("rejoin", keys.rejoin(run_id, i), i) for i in sc.ids]
@@ -136,6 +137,8 @@ def real(ctx: Context, t: Target, run_id: str | None = None, step: int = 5, rows
         msg = End(run_id=rid, ok=True, step=step, agent=None, message="done")
     elif t.kind == "ready":
         msg = Ready(run_id=rid, sender=who, pid=4242)
+    elif t.kind == "seen":
+        msg = Seen(run_id=rid, sender=who, agent=ctx.sc.ids[0])
     elif t.kind == "rejoin":
         msg = Rejoin(run_id=rid, sender=who, step=step, row=np.full(sh.row_width(t.agent), 0.5))
     else:
@@ -285,7 +288,7 @@ def k_far_past(ctx: Context, t: Target) -> Made:
 
 
 def k_wrong_sender(ctx: Context, t: Target) -> Made:
-    if t.kind not in ("obs", "record", "ready", "report"):
+    if t.kind not in ("obs", "record", "ready", "seen", "report"):
         return None
     other = [i for i in ctx.sc.ids if i != t.agent] + [STRANGER + 1]
     return real(ctx, t, sender=ctx.rng.choice(other)), every("wrong_sender")
@@ -293,7 +296,7 @@ def k_wrong_sender(ctx: Context, t: Target) -> Made:
 
 def k_wrong_record_type(ctx: Context, t: Target) -> Made:
     """A message of the current run of another kind than the key's (its tag differs)."""
-    kinds = ("obs", "leader", "record", "grant", "end", "ready", "report", "rejoin")
+    kinds = ("obs", "leader", "record", "grant", "end", "ready", "seen", "report", "rejoin")
     kind = ctx.rng.choice([k for k in kinds if k != t.kind])
     return real(ctx, Target(kind, t.key, agent=ctx.sc.ids[-1])), every("malformed")
 

@@ -184,6 +184,55 @@ def test_a_rejoin_ready_that_comes_before_its_token_is_taken_when_the_token_come
     assert tried == [2]
 
 
+def test_a_rejoiner_resumes_only_once_everyone_it_hears_from_has_seen_it():
+    """Forked restarts in peer mode showed a neighbour publishing its state of the resume step
+    4 ms before it saw the rejoiner's new token: that state never arrived and the run stalled.
+    The clock now waits for a Seen from every present agent the rejoiner hears from; a rejoin
+    Ready of one of those counts as its Seen; the rejoiner's token gone empties the set."""
+    from poscon.shared.model.graphs import possible_neighbours
+    from poscon.shared.wire.messages import Seen
+
+    sc = load_scenario(SC)
+    run = MemoryRun(sc, hand_design(sc, 0.2), T=120, window=4, on_agent_loss="continue")
+    clock = run.clock
+    clock.start()
+    clock.started = True
+    clock.present = set(clock.agents)
+    feeds = possible_neighbours(sc, 2)
+    assert len(feeds) >= 2, feeds
+    tried: list[int] = []
+    clock.away.rejoin = lambda a, last_complete, upto: tried.append(a)
+
+    def seen(j: int) -> None:
+        clock._on_seen(keys.seen(RID, j), codec.encode(Seen(run_id=RID, sender=j, agent=2)))
+
+    ready = Ready(run_id=RID, sender=2, pid=1, digest=clock._expected_digest(2), rejoin=True)
+    clock._on_ready(keys.ready(RID, 2), codec.encode(ready))
+    assert tried == [] and clock.error is None  # nobody has seen it yet
+    for j in feeds[:-1]:
+        seen(j)
+    assert tried == []
+    seen(feeds[-1])
+    assert tried == [2]
+    # its token goes (it died again): the next incarnation must be seen afresh
+    clock._on_alive(keys.alive_agent(RID, 2), False)
+    clock._on_alive(keys.alive_agent(RID, 2), True)
+    tried.clear()
+    clock._on_ready(keys.ready(RID, 2), codec.encode(ready))
+    assert tried == []
+    # a neighbour that is gone is not waited for; one that rejoins itself counts by its Ready
+    clock.present.discard(feeds[0])
+    for j in feeds[2:]:
+        seen(j)
+    if feeds[1] != 0:
+        back = Ready(run_id=RID, sender=feeds[1], pid=2, digest=clock._expected_digest(feeds[1]), rejoin=True)
+        clock._on_ready(keys.ready(RID, feeds[1]), codec.encode(back))
+    else:
+        seen(0)
+    assert 2 in tried
+    assert "wrong_sender" not in clock.drops.nonzero()
+
+
 def test_the_leader_lost_stops_the_run_even_under_continue():
     sc = load_scenario(SC)
     run = MemoryRun(sc, hand_design(sc, 0.2), T=120, window=4, deadline=0.5, on_agent_loss="continue",

@@ -274,6 +274,18 @@ def test_ready_carries_digest_and_rejoin_and_the_rejoin_message_round_trips():
                   SH, RID, 2) == "malformed"
 
 
+def test_a_seen_round_trips_and_names_a_follower():
+    from poscon.shared.wire.messages import Seen
+
+    m = Seen(run_id=RID, sender=0, agent=3)  # the leader sees follower 3
+    assert codec.decode_seen(codec.encode(m), RID, sender=0) == m
+    assert reason(codec.decode_seen, codec.encode(m), RID, 2) == "wrong_sender"
+    assert reason(codec.decode_seen, codec.encode(m), "other-run", 0) == "foreign_run"
+    for bad in ([VERSION, Tag.SEEN, RID, 2, 0], [VERSION, Tag.SEEN, RID, 2, 1.0], [VERSION, Tag.SEEN, RID, 2],
+                [VERSION, Tag.SEEN, RID, 2, True]):
+        assert reason(codec.decode_seen, msgpack.packb(bad), RID, 2) == "malformed", bad  # agent: a follower id
+
+
 def test_a_grant_names_the_followers_declared_lost():
     g = Grant(run_id=RID, upto=20, first=5, sigma=(0, 1), window=16, gone=(3, 7))
     assert codec.decode_grant(codec.encode(g), RID, n_graphs=2) == g

@@ -51,6 +51,7 @@ def decoder(sc, t: spray.Target):
         "grant": lambda p, rid: codec.decode_grant(p, rid, len(links), links),
         "end": lambda p, rid: codec.decode_end(p, rid),
         "ready": lambda p, rid: codec.decode_ready(p, rid, sender=t.agent),
+        "seen": lambda p, rid: codec.decode_seen(p, rid, sender=t.agent),
         "report": lambda p, rid: codec.decode_report(p, rid, sender=t.agent),
         "rejoin": lambda p, rid: codec.decode_rejoin(p, sh, rid, t.agent),
     }[t.kind]
@@ -247,7 +248,7 @@ def test_lost_links_of_a_refused_record_block_stay_out_of_the_record():
     assert_prefix_of(run.trajectory(), simulate(run.sc, run.design, steps=run.T))
 
 
-@pytest.mark.parametrize("kind", ["obs", "leader", "record", "grant", "end", "ready", "report", "rejoin"])
+@pytest.mark.parametrize("kind", ["obs", "leader", "record", "grant", "end", "ready", "seen", "report", "rejoin"])
 def test_a_deeply_nested_field_is_malformed_not_an_internal_error(kind):
     sc = load_scenario(SCENARIO)
     ctx = spray.Context(sc, "run1", 3000, random.Random(1))

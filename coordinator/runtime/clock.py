@@ -27,8 +27,10 @@ clock feeds. What it guarantees:
 - **Crashes.** Under a plan with crashes, follower i absent for [a, b) files its row of step a
   (its held state) and is killed; the clock waits for nobody else's leave: i is excused at the
   steps a < k < b, whose record rows are the held one (u = NaN, as the simulator records it), and
-  no step >= b is granted before i, restarted with ``--rejoin``, has sent its rejoin Ready and
-  been told (``Rejoin``) to resume at b from that held state.
+  no step >= b is granted before i, restarted with ``--rejoin``, has sent its rejoin Ready, has
+  been seen by every agent it hears from (each says so, ``Seen``, when i's new token appears: only
+  then is a state it publishes sure to reach i), and has been told (``Rejoin``) to resume at b
+  from that held state.
 - **Link losses.** A follower under ``--link-timeout`` reports in its record blocks the links it
   gave up on; they go into the record's effective graphs (``Recorder.add_faults``).
 - **Integrity.** Every Ready carries the digest of the agent's experiment (``model.digest``); one
@@ -58,6 +60,7 @@ from poscon.shared.errors import ProtocolError, RunError, ScenarioError
 from poscon.shared.model.digest import differences, experiment_digest
 from poscon.shared.model.fault_realization import FaultRealization
 from poscon.shared.model.gains import Design
+from poscon.shared.model.graphs import possible_neighbours
 from poscon.shared.model.scenario import Scenario, agent_name
 from poscon.shared.model.seeded import switching_signal
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
@@ -147,6 +150,11 @@ class Clock:
         self.away = Absences(self.shapes, T, self.ring, None if faults is None else faults.absent, self.agents,
                              keep_recent=self.on_loss == "continue")
         """Crashes, losses and rejoins: who is excused at which steps, and what they are held at."""
+        self.seen: dict[int, set[int]] = {}
+        """follower -> the agents that have seen its current token after their Ready (``Seen``,
+        or a rejoin Ready of theirs, which waits for its peers' tokens); emptied when it goes."""
+        self.feeds: dict[int, tuple[int, ...]] = {}
+        """rejoiner -> the agents it may hear (``possible_neighbours``): who must have seen it."""
         self.waits: dict[int, tuple[int, tuple[int, ...]]] = {}
         """follower -> (k, js): the step it last said it was stuck at, and whose states it waited for."""
         self._digests: dict[int, tuple[tuple[str, str], ...]] = {}
@@ -192,6 +200,8 @@ class Clock:
         self.bus.subscribe_keyed(keys.ready_sub(rid), self._on_ready)
         rejoiners = self.sc.ids if self.on_loss == "continue" else {s[0] for s in self.away.spans}
         self.rejoin_pub = {i: self.bus.publisher(keys.rejoin(rid, i)) for i in rejoiners}
+        self.feeds = {i: possible_neighbours(self.sc, i) for i in rejoiners}
+        self.bus.subscribe_keyed(keys.seen_sub(rid), self._on_seen)
         self.bus.subscribe_keyed(keys.report_sub(rid), self._on_report)
         self.bus.token(keys.alive_clock(rid))
         self.bus.watch(keys.alive_sub(rid), self._on_alive)
@@ -230,6 +240,7 @@ class Clock:
                 self._maybe_start()
             else:
                 self.present.discard(who)
+                self.seen.pop(who, None)  # its next incarnation must be seen afresh
                 self.waits.pop(who, None)  # whom a process that ended said it waits for: moot now
                 if (self.on_loss == "continue" and who != keys.LEADER_ID) or self.away.away(who, self.last_complete):
                     return  # its crash: the plan excuses it
@@ -256,8 +267,14 @@ class Clock:
                     self._abort(f"{agent_name(a)} asked to rejoin (--rejoin) during the roll call: a run "
                                 "that has not started is joined without --rejoin", agent_name(a))
                 elif m.rejoin:
+                    # its Ready waited for its peers' tokens: it has seen every rejoiner it feeds
+                    for x, feeds in self.feeds.items():
+                        if a in feeds and x in self.present:  # (x's current token, if it has one)
+                            self.seen.setdefault(x, set()).add(a)
                     self.away.rejoin_ready.add(a)
                     self._maybe_rejoin(a)
+                    for x in sorted(self.away.rejoin_ready - {a}):
+                        self._maybe_rejoin(x)
                 else:
                     self.ready.add(a)
                     self._maybe_start()
@@ -300,9 +317,30 @@ class Clock:
 
     # -- crashes and rejoins -------------------------------------------------------------------
 
+    def _on_seen(self, key: str, payload: bytes) -> None:
+        got = self._agent_message("seen", codec.decode_seen, key, payload)
+        if got is None:
+            return
+        j, m = got
+        with self.lock:
+            if j not in self.col or m.agent not in self.feeds:
+                self.drops.add("wrong_sender")  # no such agent, or about one that cannot rejoin
+                return
+            # kept even before we see that token ourselves (it may reach j first); the token's
+            # deletion empties the set, long before a restart's new token can be seen
+            self.seen.setdefault(m.agent, set()).add(j)
+            self._maybe_rejoin(m.agent)
+
+    def _unseen(self, a: int) -> list[int]:
+        """The agents follower a hears from that are here and have not seen its token. Lock held."""
+        have = self.seen.get(a, set())
+        return [j for j in self.feeds.get(a, ()) if j in self.present and j not in have
+                and not (j != keys.LEADER_ID and self.away.away(j, self.last_complete))]
+
     def _maybe_rejoin(self, a: int) -> None:
-        """Tell follower a where to resume once its rejoin Ready is in and its token seen. Lock held."""
-        if a not in self.away.rejoin_ready or a not in self.present:
+        """Tell follower a where to resume once its rejoin Ready is in, its token seen by us and by
+        every agent it hears from (else a state one of them publishes may not reach it). Lock held."""
+        if a not in self.away.rejoin_ready or a not in self.present or self._unseen(a):
             return
         got = self.away.rejoin(a, self.last_complete, self.upto)
         if got is None:
@@ -586,8 +624,12 @@ class Clock:
             return False
         late = self.away.overdue(self.upto + 1)
         if late:
-            self._abort(f"{agent_name(late[0])} did not rejoin at step {self.upto + 1} within "
-                        f"{self.startup_timeout:g} s of its planned restart", agent_name(late[0]))
+            a = late[0]
+            unseen = self._unseen(a) if a in self.away.rejoin_ready and a in self.present else []
+            why = (f": {', '.join(agent_name(j) for j in unseen)} did not see it (no Seen: not linked to it?)"
+                   if unseen else "")
+            self._abort(f"{agent_name(a)} did not rejoin at step {self.upto + 1} within "
+                        f"{self.startup_timeout:g} s of its planned restart{why}", agent_name(a))
         return bool(late)
 
     def _abort_roll_call(self) -> None:

@@ -179,11 +179,8 @@ class Launch:
 
     def _spawn(self, name: str, argv: list[str],
                stdout: int | IO = subprocess.DEVNULL) -> "subprocess.Popen | ForkedProcess":
-        # With --spawn fork the agents' first start is forked. A planned restart is exec'd, as
-        # without it: forked, a rejoiner is up within milliseconds of its crash, which showed (peer
-        # mode, 2 of 4 runs) that a neighbour may publish the resume step's state before it knows
-        # the rejoiner's subscriber (deploy/RUNTIME.md, "Forked agents"); an exec'd one starts ~0.5 s later.
-        if self.plan.fork_server and name != "clock" and name not in self.procs:
+        # with --spawn fork every agent is forked, its planned restarts too
+        if self.plan.fork_server and name != "clock":
             if self.forks is None:
                 from poscon.coordinator.runtime.forked import ForkServerClient
 

@@ -14,12 +14,12 @@ to it). Everyone may watch ``alive/**`` and may tell everyone what it subscribes
 is checked at ingress). Zenoh checks each message at the process that receives it, so every
 process carries the whole list (``run_acl`` is deterministic: all processes build the same one).
 
-    follower i   W: obs/i/*, record/i, ready/i, report/i       T: alive/agent/i
+    follower i   W: obs/i/*, record/i, ready/i, seen/i, report/i   T: alive/agent/i
                  R: obs/j/* for every possible in-neighbour j, leader if it ever hears it, ctl/**
-    leader       W: leader, ready/0, report/0                   T: alive/agent/0
+    leader       W: leader, ready/0, seen/0, report/0               T: alive/agent/0
                  R: ctl/**
-    clock        W: ctl/**                                      T: alive/clock
-                 R: leader, record/*, ready/*, report/*
+    clock        W: ctl/**                                          T: alive/clock
+                 R: leader, record/*, ready/*, seen/*, report/*
     everyone     watches alive/** (liveliness subscriber and query)
 
 With a router (``router="clock"``: the clock's session routes and agents are its clients, as
@@ -80,14 +80,16 @@ def permissions(sc: Scenario, run_id: str, *, router: str | None = None) -> dict
     out: dict[str, dict[str, list[str]]] = {}
     out[CLOCK] = {"put": [ctl], "token": [keys.alive_clock(run_id)],
                   "subscribe": [keys.leader(run_id), keys.record_sub(run_id), keys.ready_sub(run_id),
-                                keys.report_sub(run_id)]}
+                                keys.seen_sub(run_id), keys.report_sub(run_id)]}
     lead = keys.LEADER_ID
-    out[LEADER] = {"put": [keys.leader(run_id), keys.ready(run_id, lead), keys.report(run_id, lead)],
+    out[LEADER] = {"put": [keys.leader(run_id), keys.ready(run_id, lead), keys.seen(run_id, lead),
+                           keys.report(run_id, lead)],
                    "subscribe": [ctl], "token": [keys.alive_agent(run_id, lead)]}
     for i in sorted(sc.ids):
         heard = possible_neighbours(sc, i)
         out[follower_name(i)] = {
-            "put": [keys.observer_graphs_sub(run_id, i), keys.record(run_id, i), keys.ready(run_id, i), keys.report(run_id, i)],
+            "put": [keys.observer_graphs_sub(run_id, i), keys.record(run_id, i), keys.ready(run_id, i),
+                    keys.seen(run_id, i), keys.report(run_id, i)],
             "subscribe": [*(keys.observer_graphs_sub(run_id, j) for j in heard if j != lead),
                           *([keys.leader(run_id)] if lead in heard else []), ctl],
             "token": [keys.alive_agent(run_id, i)]}

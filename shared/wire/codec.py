@@ -28,7 +28,7 @@ from poscon.shared.errors import ProtocolError
 from poscon.shared.model.faults import MAX_DELAY
 from poscon.shared.record.rows import Shapes
 from poscon.shared.wire.messages import (MAX_LOST, MAX_STEPS, MAX_WINDOW, VERSION, Drops, End, Grant, LeaderBlock,
-                                         ObserverState, Ready, RecordBlock, Rejoin, Report, Tag)
+                                         ObserverState, Ready, RecordBlock, Rejoin, Report, Seen, Tag)
 
 _M = TypeVar("_M")
 
@@ -95,6 +95,8 @@ def encode(msg: object) -> bytes:
         body = [VERSION, Tag.READY, msg.run_id, msg.sender, msg.pid, dict(msg.digest), msg.rejoin]
     elif isinstance(msg, Rejoin):
         body = [VERSION, Tag.REJOIN, msg.run_id, msg.sender, msg.step, _vec(msg.row)]
+    elif isinstance(msg, Seen):
+        body = [VERSION, Tag.SEEN, msg.run_id, msg.sender, msg.agent]
     elif isinstance(msg, Report):
         body = [VERSION, Tag.REPORT, msg.run_id, msg.sender, msg.last_step, dict(msg.dropped)]
     else:
@@ -353,6 +355,13 @@ def decode_ready(buf: bytes, run_id: str | None = None, sender: int | None = Non
         raise _bad("rejoin is not a boolean")
     return Ready(run_id=b[2], sender=fid, pid=_int(b[4], "pid", 0, 2**31 - 1),
                  digest=tuple(sorted(b[5].items())), rejoin=b[6])
+
+
+def decode_seen(buf: bytes, run_id: str | None = None, sender: int | None = None) -> Seen:
+    """A Seen of agent ``sender`` (the id in its key; 0 is the leader) about follower ``agent``."""
+    b = _unpack(buf, Tag.SEEN, 5, run_id)
+    who = _sender(b[3], sender, 0)
+    return Seen(run_id=b[2], sender=who, agent=_int(b[4], "agent", 1, 2**31 - 1))
 
 
 def decode_rejoin(buf: bytes, shapes: Shapes, run_id: str | None = None, sender: int | None = None) -> Rejoin:

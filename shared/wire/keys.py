@@ -3,18 +3,19 @@
 Layout (``R`` = run id, ``I`` = agent id, 0 = leader, ``P`` = graph index; ``v3`` = protocol
 version, ``messages.VERSION``)::
 
-    poscon/v3/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
+    poscon/v4/R/obs/I/P          follower I -> its out-neighbours in graph P: ObserverState of a
                                  step k with sigma(k) = P (w_I(k) only)
-    poscon/v3/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
-    poscon/v3/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
-    poscon/v3/R/ctl/grant        clock -> all: Grant (steps allowed, sigma and planned link
+    poscon/v4/R/leader           leader -> followers with a_i0 = 1 and clock: LeaderBlock
+    poscon/v4/R/record/I         follower I -> clock: RecordBlock (x, w, eta, y, u of some steps)
+    poscon/v4/R/ctl/grant        clock -> all: Grant (steps allowed, sigma and planned link
                                  faults of each step)
-    poscon/v3/R/ctl/end          clock -> all: End (run done or aborted)
-    poscon/v3/R/ctl/rejoin/I     clock -> follower I: Rejoin (resume step and held state)
-    poscon/v3/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
-    poscon/v3/R/report/I         agent -> clock: Report (drop counts, at the end)
-    poscon/v3/R/alive/clock      liveliness token of the clock
-    poscon/v3/R/alive/agent/I    liveliness token of agent I (one per agent per run)
+    poscon/v4/R/ctl/end          clock -> all: End (run done or aborted)
+    poscon/v4/R/ctl/rejoin/I     clock -> follower I: Rejoin (resume step and held state)
+    poscon/v4/R/ready/I          agent -> clock: Ready (subscribed, and sees its peers)
+    poscon/v4/R/seen/I           agent -> clock: Seen (a rejoining follower's token is seen)
+    poscon/v4/R/report/I         agent -> clock: Report (drop counts, at the end)
+    poscon/v4/R/alive/clock      liveliness token of the clock
+    poscon/v4/R/alive/agent/I    liveliness token of agent I (one per agent per run)
 
 The run id is in every key, so two runs on one network never deliver to each other. Wildcards
 (``*``, ``**``) appear only in the ``*_sub`` functions, i.e. only in subscriptions. Room for later
@@ -87,6 +88,11 @@ def ready(run_id: str, agent: int) -> str:
     return f"{_run(run_id)}/ready/{_agent(agent)}"
 
 
+def seen(run_id: str, agent: int) -> str:
+    """Where agent ``agent`` says whose (rejoining follower's) token it has seen (``Seen``)."""
+    return f"{_run(run_id)}/seen/{_agent(agent)}"
+
+
 def report(run_id: str, agent: int) -> str:
     return f"{_run(run_id)}/report/{_agent(agent)}"
 
@@ -131,6 +137,10 @@ def ready_sub(run_id: str) -> str:
     return f"{_run(run_id)}/ready/*"
 
 
+def seen_sub(run_id: str) -> str:
+    return f"{_run(run_id)}/seen/*"
+
+
 def report_sub(run_id: str) -> str:
     return f"{_run(run_id)}/report/*"
 
@@ -150,7 +160,7 @@ def parse_alive(run_id: str, key: str) -> int | None:
 
 
 def parse_agent_key(run_id: str, kind: str, key: str) -> int:
-    """The agent id of ``poscon/v3/R/<kind>/I``."""
+    """The agent id of ``poscon/v4/R/<kind>/I``."""
     base = f"{_run(run_id)}/"
     if not key.startswith(base):
         raise ProtocolError("foreign_run", f"key {key!r} is not of run {run_id}")

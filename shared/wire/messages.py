@@ -12,6 +12,8 @@ float64 arrays of exact, scenario-determined lengths (the codec checks them agai
                                                                  the planned faults of its steps)
     clock  -> agents End                            ctl/end      once
     agent  -> clock  Ready                          ready/I      once, at start-up (and at a rejoin)
+    agent  -> clock  Seen                           seen/I       when it sees a (rejoining) follower's
+                                                                 token after its own Ready
     clock  -> fol. I Rejoin                         ctl/rejoin/I once per rejoin: resume step, held state
     agent  -> clock  Report                         report/I     once, after End
 
@@ -27,12 +29,14 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # vectors are numpy arrays; the records need no numpy to be defined (--help stays light)
     import numpy as np
 
-VERSION = 3
-"""Protocol version: the first element of every payload (and the ``v3`` of every key, ``keys.ROOT``).
+VERSION = 4
+"""Protocol version: the first element of every payload (and the ``v4`` of every key, ``keys.ROOT``).
 2: the Grant carries the planned link faults of its steps (``drops``, ``delays``).
 3: RecordBlock carries the links its follower gave up on (``lost``, ``--link-timeout``); Ready
 carries the experiment's digest and whether the agent rejoins; the clock answers a rejoin with
-``Rejoin``."""
+``Rejoin``.
+4: an agent says (``Seen``) when it sees a follower's token appear after its own Ready, and the
+clock resumes a rejoiner only once everyone it hears from has seen it."""
 
 MAX_WINDOW = 256
 """Upper bound on any grant window and leader block length (steps)."""
@@ -75,6 +79,7 @@ class Tag:
     REPORT = 6
     RECORD_BLOCK = 7
     REJOIN = 8
+    SEEN = 9
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -197,6 +202,19 @@ class Ready:
     the clock refuses an agent whose items differ from its own, naming them."""
     rejoin: bool = False
     """A follower restarted after a crash (``poscon follower --rejoin``): it waits for ``Rejoin``."""
+
+
+@dataclass(frozen=True, slots=True)
+class Seen:
+    """Agent ``sender`` sees the liveliness token of follower ``agent``, which appeared after
+    ``sender``'s own Ready (a restarted follower's): from now on it knows that follower's
+    subscribers (a token comes after the subscribers declared before it), so what it publishes
+    reaches it. Before that, a state it publishes may not (seen: a neighbour's state of the resume
+    step published 4 ms before it saw the rejoiner's token never arrived)."""
+
+    run_id: str
+    sender: int
+    agent: int
 
 
 @dataclass(frozen=True, slots=True, eq=False)
