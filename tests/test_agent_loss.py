@@ -360,9 +360,8 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
     by hand brings it back; the run completes, the record marks its absence, and it replays
     exactly unless a follower counted a revoked state (then the record says so). Started
     ``wait`` s after the kill: past the deadline (declared lost first), or at once, so that its
-    Ready may reach the clock before the loss is declared. The clock does not rejoin on such a
-    Ready (a known gap, in deploy/RUNTIME.md): follower 3 then stays absent to the end, and the
-    rejoiner says so and exits 1 (it once exited 0, as if it had rejoined)."""
+    Ready reaches the clock before the loss is declared: the clock keeps it and rejoins it once
+    the step it was declared lost at is complete (it once left such a rejoiner out to the end)."""
     sc = load_scenario(SC)
     T = 6000  # 20 s at 300 steps/s: room after the kill, the 5 s wait and the rejoiner's start-up
     run_id = "K" + uuid.uuid4().hex[:10]
@@ -395,11 +394,8 @@ def test_a_follower_killed_by_hand_under_continue_is_held_and_rejoins_by_hand(tm
     traj = load_trajectory(out)
     absent = traj.arrays()["fault_absent"].tolist()
     assert len(absent) == 1 and absent[0][0] == 3 and 0 < absent[0][1] < absent[0][2] <= T, (absent, back.stderr)
-    if absent[0][2] < T:  # back before the end
-        assert back.returncode == 0, back.stderr
-    else:  # its Ready came before the loss was declared: it says it did not rejoin
-        assert wait == 0.0, (absent, back.stderr)
-        assert back.returncode == 1 and "the run ended before follower 3 could rejoin it" in back.stderr, back.stderr
+    assert absent[0][2] < T, (absent, back.stderr)  # back before the end, also from an early Ready
+    assert back.returncode == 0, back.stderr
     s = summary(out)
     if s["dropped"]["total"].get("revoked", 0) == 0:
         assert_replay_exact(out, sc)

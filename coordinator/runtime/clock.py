@@ -509,6 +509,8 @@ class Clock:
             self.t_done = self.last_progress
             self.wake.set()
             return
+        for a in sorted(away.rejoin_ready):  # a rejoiner whose Ready came before its loss was declared:
+            self._maybe_rejoin(a)  # it can rejoin once the step it was declared lost at is complete
         if self.rate is not None:
             self.wake.set()  # the main thread paces the grants
         elif self.last_complete + self.window - self.upto >= self.half:
