@@ -127,7 +127,8 @@ def run_command(argv: list[str]) -> int:
 
 class ForkServer:
     """The loop: requests from stdin, exits of children, in one thread (a fork copies only the
-    thread that calls it: with no other thread, no lock can be caught held)."""
+    thread that calls it: with no other Python thread, no lock of ours or Python's can be caught
+    held; numpy's idle OpenBLAS worker is not copied, and OpenBLAS starts another in the child)."""
 
     def __init__(self) -> None:
         self.children: set[int] = set()
