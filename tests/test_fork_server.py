@@ -8,6 +8,7 @@ exec'd and the simulator, with a planned crash and restart, a follower killed by
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -15,6 +16,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -137,27 +139,37 @@ def forked_agents(run_id: str) -> dict[str, int]:
     return {comm(p): p for p in pids if comm(p).startswith(("follower", "leader"))}
 
 
-def test_a_forked_follower_killed_by_hand_ends_the_run_naming_it(tmp_path):
-    run_id = "K" + uuid.uuid4().hex[:10]
+@contextlib.contextmanager
+def started_run(tmp_path: Path, prefix: str, *args: str) -> Iterator[tuple[subprocess.Popen, str, Path]]:
+    """``poscon run ARGS`` of a million steps, past its first progress line: (launcher, run id,
+    run directory). On the way out nothing of the run is left (the launcher killed if it still
+    runs, then whatever of the run remains)."""
+    run_id = prefix + uuid.uuid4().hex[:10]
     out = tmp_path / "run"
-    p = subprocess.Popen(CLI + ["run", "paper-repaired", "--steps", "1000000", "--spawn", "fork", "--deadline", "2",
-                                "--out", str(out), "--run-id", run_id, "--rerun", "off"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(CLI + ["run", *args, "--steps", "1000000", "--out", str(out), "--run-id", run_id,
+                                "--rerun", "off"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in p.stderr:
             if line.startswith("step "):
                 break
+        yield p, run_id, out
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+        p.stdout.close()
+        p.stderr.close()
+        for pid in run_processes(run_id):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_a_forked_follower_killed_by_hand_ends_the_run_naming_it(tmp_path):
+    with started_run(tmp_path, "K", "paper-repaired", "--spawn", "fork", "--deadline", "2") as (p, run_id, out):
         agents = forked_agents(run_id)
         assert sorted(agents) == [f"follower {i}" for i in range(1, 6)] + ["leader"], agents
         os.kill(agents["follower 3"], signal.SIGKILL)
         stdout, stderr = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-        left = wait_gone(run_id, 10)
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
+        assert wait_gone(run_id, 10) == [], "processes left behind"
     assert p.returncode == 1, stderr
     s = summary(out)
     assert s["status"] == "aborted" and s["error"]["agent"] == "follower 3", s.get("error")
@@ -165,28 +177,15 @@ def test_a_forked_follower_killed_by_hand_ends_the_run_naming_it(tmp_path):
 
 
 def test_ctrl_c_of_a_forked_run_leaves_no_process_behind(tmp_path):
-    run_id = "C" + uuid.uuid4().hex[:10]
-    out = tmp_path / "run"
-    p = subprocess.Popen(CLI + ["run", "paper", "--steps", "1000000", "--spawn", "fork", "--out", str(out),
-                                "--run-id", run_id, "--rerun", "off"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        for line in p.stderr:
-            if line.startswith("step "):
-                break
+    with started_run(tmp_path, "C", "paper", "--spawn", "fork") as (p, run_id, out):
         assert len(forked_agents(run_id)) == 6, "the run did not start"
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=30)
         assert p.returncode == 130
         assert wait_gone(run_id, 5) == []
-        s = summary(out)
-        assert s["status"] == "aborted" and s["runtime"]["last_complete_step"] >= 0
-        assert all(np.isfinite(f.w).all() for f in load_trajectory(out).followers.values())
-    finally:
-        if p.poll() is None:
-            p.kill()
-        for pid in run_processes(run_id):
-            os.kill(pid, signal.SIGKILL)
+    s = summary(out)
+    assert s["status"] == "aborted" and s["runtime"]["last_complete_step"] >= 0
+    assert all(np.isfinite(f.w).all() for f in load_trajectory(out).followers.values())
 
 
 @pytest.mark.parametrize("spawn", ["exec", "fork"])
@@ -194,20 +193,9 @@ def test_a_launcher_killed_outright_leaves_no_process_behind(tmp_path, spawn):
     """SIGKILL of ``poscon run`` itself (no clean-up of its own runs): its exec'd children get
     SIGTERM by their parent-death signal; forked agents are ended by the fork server, whose
     requests pipe closes with the launcher."""
-    run_id = "D" + uuid.uuid4().hex[:10]
-    p = subprocess.Popen(CLI + ["run", "paper", "--steps", "1000000", "--spawn", spawn, "--out", str(tmp_path / "run"),
-                                "--run-id", run_id, "--rerun", "off"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        for line in p.stderr:
-            if line.startswith("step "):
-                break
+    with started_run(tmp_path, "D", "paper", "--spawn", spawn) as (p, run_id, _):
         assert len(run_processes(run_id)) >= 7, "the run did not start"
         p.kill()
         p.wait(timeout=10)
         left = wait_gone(run_id, 15)
         assert left == [], f"left behind: {left}"
-    finally:
-        p.stderr.close()
-        for pid in run_processes(run_id):
-            os.kill(pid, signal.SIGKILL)

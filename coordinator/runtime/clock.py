@@ -235,8 +235,7 @@ class Clock:
         with self.lock:
             if alive:
                 self.present.add(who)
-                if who in self.away.rejoin_ready:
-                    self._maybe_rejoin(who)  # its rejoin Ready came before its token
+                self._maybe_rejoin(who)  # if its rejoin Ready came before its token
                 self._maybe_start()
             else:
                 self.present.discard(who)
@@ -272,9 +271,7 @@ class Clock:
                         if a in feeds and x in self.present:  # (x's current token, if it has one)
                             self.seen.setdefault(x, set()).add(a)
                     self.away.rejoin_ready.add(a)
-                    self._maybe_rejoin(a)
-                    for x in sorted(self.away.rejoin_ready - {a}):
-                        self._maybe_rejoin(x)
+                    self._maybe_rejoin_all()  # a's, and those that waited for a to see them
                 else:
                     self.ready.add(a)
                     self._maybe_start()
@@ -352,6 +349,11 @@ class Clock:
         self._event(b, "rejoin", f"{agent_name(a)} rejoins from its held state")
         if self.started:
             self._grant()
+
+    def _maybe_rejoin_all(self) -> None:
+        """``_maybe_rejoin`` for every follower whose rejoin Ready is in. Lock held."""
+        for a in sorted(self.away.rejoin_ready):
+            self._maybe_rejoin(a)
 
     def _event(self, k: int, kind: str, text: str) -> None:
         """A line in the Rerun view's events (``RerunSink.fault_event``: thread-safe) for what the
@@ -509,8 +511,8 @@ class Clock:
             self.t_done = self.last_progress
             self.wake.set()
             return
-        for a in sorted(away.rejoin_ready):  # a rejoiner whose Ready came before its loss was declared:
-            self._maybe_rejoin(a)  # it can rejoin once the step it was declared lost at is complete
+        if away.rejoin_ready:  # a rejoiner whose Ready came before its loss was declared rejoins
+            self._maybe_rejoin_all()  # once the step it was declared lost at is complete
         if self.rate is not None:
             self.wake.set()  # the main thread paces the grants
         elif self.last_complete + self.window - self.upto >= self.half:
