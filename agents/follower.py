@@ -7,8 +7,9 @@ agents can be its neighbours in which graph (``model.graphs``). Each step k it
    only its out-neighbours of that graph (``graphs.out_neighbours``) subscribe to;
 2. forms y_i(k), u_i(k) (``laws.follower_emit``: no neighbour data needed) and files the record
    row of step k in the one row layout (``record.rows``), sent to the clock in ``RecordBlock``s;
+   the state itself lives in that row (two rows taking turns, ``state``), stepped in place;
 3. waits for w_j(k) of the in-neighbours of the *current* graph G_sigma(k) (and x0(k) when
-   a_i0 = 1), and takes the step ``laws.follower_advance`` with them, summed in
+   a_i0 = 1), and takes the step of ``laws.follower_step`` with them, summed in
    ``graphs.neighbours`` order: the simulator's step (G = 1), so the values are its values; then
    goes on with step k+1 once the clock's grant allows it.
 
@@ -42,6 +43,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+from typing import NamedTuple
 
 import numpy as np
 
@@ -62,6 +64,28 @@ from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import MAX_LOST, MAX_WINDOW, VERSION, Grant, RecordBlock
 
 _EMPTY: dict = {}
+
+
+class _RowViews(NamedTuple):
+    """Views of one row of ``FollowerAgent.state`` (step k) and of the other (step k + 1), made once:
+    the laws write into them with ``out=``."""
+
+    row: np.ndarray      # (width,) the whole row of step k: what is filed
+    head: np.ndarray     # (1, head) [w | x | eta] of step k: what ``follower_emit`` reads
+    yu: np.ndarray       # (1, q + m) [y | u] of step k: where it writes
+    tail: np.ndarray     # (1, width - n0) [x | eta | y | u] of step k: what ``plant_step`` reads
+    w: np.ndarray        # (1, n0) w(k)
+    w_vec: np.ndarray    # (n0,) w(k), for the wire
+    w_next: np.ndarray   # (1, n0) w(k+1) in the other row
+    w_next_vec: np.ndarray
+    xe_next: np.ndarray  # (1, n (+ n)) [x | eta](k+1) in the other row
+
+    @staticmethod
+    def of(state: np.ndarray, at: int, fb: laws.FollowerBatch) -> "_RowViews":
+        n0, head, nxt = fb.n0, fb.head, 1 - at
+        r, o = state[at:at + 1], state[nxt:nxt + 1]
+        return _RowViews(row=state[at], head=r[:, :head], yu=r[:, head:], tail=r[:, n0:], w=r[:, :n0],
+                         w_vec=state[at, :n0], w_next=o[:, :n0], w_next_vec=state[nxt, :n0], xe_next=o[:, n0:head])
 HEARD_STEPS = 64
 """Steps a follower remembers the states it heard, to tell a duplicate from a forgery."""
 
@@ -84,7 +108,7 @@ class FollowerAgent(AgentBase):
         self.n_graphs = len(sc.graphs)
         self.of = sc.controller == "output"
         K3 = gains.K3 if self.of else np.zeros((f.n, f.q))
-        self.fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, gains.K1, gains.K2, K3)])
+        self.fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, gains.K1, gains.K2, K3)], self.of)
         self.A0 = np.ascontiguousarray(sc.leader.A)
         self.mu = float(mu)
         self.nbrs: tuple[tuple[int, ...], ...] = tuple(neighbours(g, fid) for g in sc.graphs)
@@ -101,10 +125,13 @@ class FollowerAgent(AgentBase):
         self.peers = frozenset(self.possible) | frozenset().union(*self.outs)
         _, xs = initial_states(sc, seed)
         self.k = 0
-        self.x = xs[fid][None, :].copy()
-        self.eta = np.zeros((1, f.n))
-        self.w = np.zeros((1, sc.leader.n))
-        self.out: laws.StepOut | None = None
+        width = self.shapes.row_width(fid)
+        self.state = np.zeros((2, width))
+        """The rows of steps k and k + 1 (record layout, ``record.rows``), taking turns: the state is
+        kept in the row and stepped in place (``laws``), row ``self.at`` holds step k."""
+        self.at = 0
+        self.state[0, self.shapes.row_slices(fid).x] = xs[fid]  # x_i(0); eta_i(0) = 0, w_i(0) = 0
+        self.views = (_RowViews.of(self.state, 0, self.fb), _RowViews.of(self.state, 1, self.fb))
         self.published = False
         self.keep = MAX_DELAY if delays else 0
         """Steps a received state is kept after its own: MAX_DELAY in a run with delays, else 0."""
@@ -119,7 +146,7 @@ class FollowerAgent(AgentBase):
         state of one sender and step is a forgery (``_second_copy``)."""
         self.lead: dict[int, np.ndarray] = {}
         """step -> x0(step), from the leader's blocks."""
-        self.rows = np.empty((MAX_WINDOW, self.shapes.row_width(fid)))
+        self.rows = np.empty((MAX_WINDOW, width))
         self.nrec = 0
         self.rec_first = 0
         self.flush_every = 1
@@ -168,10 +195,8 @@ class FollowerAgent(AgentBase):
             if not self.rejoining:
                 self.drops.add("duplicate")
                 return
-            sl = self.shapes.row_slices(self.agent_id)
-            self.w, self.x = m.row[sl.w][None].copy(), m.row[sl.x][None].copy()
-            if self.of:
-                self.eta = m.row[sl.eta][None].copy()
+            head = self.fb.head
+            self.state[self.at, :head] = m.row[:head]  # w, x, eta (y and u: its own, once it emits)
             self.k = self.last_step = m.step
             self.sent = m.step - 1
             self.published = False
@@ -372,7 +397,9 @@ class FollowerAgent(AgentBase):
                 if key not in box:
                     break
             else:
-                self._advance(k, p, nb, [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb], sl)
+                vals = [lead[None] if j == keys.LEADER_ID else box[(j, p)] for j in nb] if hears else \
+                    [box[key] for key in need]  # need is nb without the leader, in its order
+                self._advance(k, p, nb, vals, sl)
                 continue
             break  # a neighbour's w(k) is still missing
         if self.link_timeout is not None and self.k < self.T and self.published and (
@@ -427,32 +454,27 @@ class FollowerAgent(AgentBase):
         box, lead = self.inbox.get(k, _EMPTY), self.lead.get(k)
         return [j for j in nb if (lead is None if j == keys.LEADER_ID else (j, p) not in box)]
 
-    def _send_w(self, k: int) -> None:
-        """w(k) to the listeners of graph sigma(k): the only thing on the critical path."""
+    def _send_w(self, k: int, w: np.ndarray) -> None:
+        """w(k), (n0,), to the listeners of graph sigma(k): the only thing on the critical path."""
         if k < self.T and self.sent < k:
             if k in self.crash_at:  # our links are dropped from our crash on: nobody waits for it
                 self.sent = k
                 return
             pub = self.obs_pub.get(self.sigma[k])
             if pub is not None:
-                pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, self.w[0]))
+                pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, w))
             self.sent = k
 
-    def _send_next(self, w_next: np.ndarray) -> None:
-        """``on_w`` of the step k -> k+1: w(k+1) to the listeners of graph sigma(k+1)."""
-        self.w = w_next
-        self._send_w(self.k + 1)
-
     def _emit(self, k: int) -> None:
-        """w(k) out first; then y(k), u(k) (``laws.follower_emit``) and the record row of step k."""
-        self._send_w(k)
-        out = self.out = laws.follower_emit(self.fb, self.of, self.x, self.eta, self.w)
+        """w(k) out first; then y(k), u(k) into the row of step k (``laws.follower_emit``), which is
+        then complete and filed."""
+        v = self.views[self.at]
+        self._send_w(k, v.w_vec)
+        laws.follower_emit(self.fb, v.head, out=v.yu)
         if self.nrec == 0:
             self.rec_first = k
         n = self.nrec
-        # the row of step k in the one record layout (``record.rows``), in one copy
-        np.concatenate(self.shapes.row_parts(self.w, self.x, self.eta, out.y, out.u), axis=1,
-                       out=self.rows[n:n + 1])
+        self.rows[n] = v.row
         self.nrec = n + 1
         if self.nrec == MAX_WINDOW:
             self._flush()
@@ -480,8 +502,8 @@ class FollowerAgent(AgentBase):
         """Count what step k's box holds that it does not use: states that arrived before sigma(k)
         (and its faults) were known."""
         box = self.inbox.get(k)
-        if not box:
-            return
+        if not box or (sl is None and len(box) == len(self.need[p])):
+            return  # just the states the step read
         wrong = []
         for key in box:
             if key[1] != p:
@@ -493,22 +515,31 @@ class FollowerAgent(AgentBase):
             del box[key]  # never read: a delayed read asks for (j, sigma(k))
 
     def _advance(self, k: int, p: int, nb: tuple[int, ...], vals: list[np.ndarray], sl: StepLinks | None) -> None:
-        """State k -> k+1 by ``laws.follower_advance``, the step the simulator takes (G = 1), from
-        the rows ``vals`` of the neighbours ``nb``. w(k+1) is sent as soon as it exists, before
-        the plant update (``on_w``). ``sl``: the step's links when a grant changed them."""
+        """State k -> k+1, the step the simulator takes (the laws of ``laws.follower_step``, G = 1),
+        from the rows ``vals`` of the neighbours ``nb``, into the other row of ``state``. w(k+1) is
+        sent as soon as it exists, before the plant update. ``sl``: the step's links when a grant
+        changed them."""
         self._sort_out(k, p, sl)
         self.inbox.pop(k - self.keep, None)
         self.heard.pop(k - HEARD_STEPS, None)
         self.lead.pop(k - self.keep, None)
-        self._forget_sigma(k + 1 - MAX_WINDOW)
+        floor = self.sigma_floor
+        if floor == k - MAX_WINDOW and not self.links_at and not self.lost_at:
+            self.sigma.pop(floor, None)  # ``_forget_sigma``'s usual case: one step
+            self.sigma_floor = floor + 1
+        else:
+            self._forget_sigma(k + 1 - MAX_WINDOW)
+        v = self.views[self.at]
         if nb:
             # one (1, n0) row per neighbour, in summation order: the simulator's sum, bit for bit
-            wv = laws.consensus_term(self.w, vals)
+            wv = laws.consensus_term(v.w, vals)
         else:
-            wv = np.zeros_like(self.w)
-        send = self._send_next if k + 1 <= self.upto else None
-        self.x, self.eta, self.w = laws.follower_advance(self.fb, self.of, self.A0, self.mu, self.x, self.eta,
-                                                         self.w, self.out, wv, on_w=send)
+            wv = np.zeros_like(v.w)
+        laws.distributed_observer_step(self.A0, self.mu, v.w, wv, out=v.w_next)
+        if k + 1 <= self.upto:
+            self._send_w(k + 1, v.w_next_vec)
+        laws.plant_step(self.fb, v.tail, out=v.xe_next)
+        self.at ^= 1
         self.k = k + 1
         self.published = False
 

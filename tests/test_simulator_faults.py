@@ -78,22 +78,28 @@ def agent_run(sc: Scenario, design, T: int, real: FaultRealization) -> dict[str,
     state held while absent (u recorded as NaN). The spec the distributed run must meet."""
     A0, mu, of = np.ascontiguousarray(sc.leader.A), float(design.mu), sc.controller == "output"
     x0, xs = initial_states(sc)
-    fb, x, eta, w = {}, {}, {}, {}
+    shapes = Shapes.of(sc)
+    fb, row, cut = {}, {}, {}
     for f in sc.followers:
         g = design.for_follower(f.id)
         K3 = g.K3 if of else np.zeros((f.n, f.q))
-        fb[f.id] = laws.FollowerBatch.stack([(f.A, f.B, f.C, g.K1, g.K2, K3)])
-        x[f.id], eta[f.id], w[f.id] = xs[f.id][None].copy(), np.zeros((1, f.n)), np.zeros((1, sc.leader.n))
-    lead, past = [x0[None].copy()], [dict(w)]
+        fb[f.id] = laws.FollowerBatch.stack([(f.A, f.B, f.C, g.K1, g.K2, K3)], of)
+        cut[f.id] = shapes.row_slices(f.id)
+        row[f.id] = np.zeros((1, shapes.row_width(f.id)))  # [w | x | eta | y | u]: w(0) = eta(0) = 0
+        row[f.id][0, cut[f.id].x] = xs[f.id]
+    lead, past = [x0[None].copy()], [{i: row[i][:, cut[i].w].copy() for i in sc.ids}]
     rec: dict[str, list] = {key: [] for i in sc.ids for key in (f"x_{i}", f"w_{i}", f"eta_{i}", f"y_{i}", f"u_{i}")}
     for k in range(T + 1):
-        outs = {i: laws.follower_emit(fb[i], of, x[i], eta[i], w[i]) for i in sc.ids}
+        for i in sc.ids:
+            laws.follower_emit(fb[i], row[i][:, :fb[i].head], out=row[i][:, fb[i].head:])
         absent = set(real.absent_at(k).tolist()) if k < T else set()
         for i in sc.ids:
-            for key, v in (("x", x[i]), ("w", w[i]), ("eta", eta[i]), ("y", outs[i].y)):
-                rec[f"{key}_{i}"].append(v[0])
+            r, c = row[i][0], cut[i]
+            for key in ("x", "w", "eta", "y"):
+                part = getattr(c, key)  # eta is None under state feedback
+                rec[f"{key}_{i}"].append(np.zeros(0) if part is None else r[part].copy())
             if k < T:
-                rec[f"u_{i}"].append(np.full_like(outs[i].u[0], np.nan) if i in absent else outs[i].u[0])
+                rec[f"u_{i}"].append(np.full_like(r[c.u], np.nan) if i in absent else r[c.u].copy())
         if k == T:
             break
         g = sc.graphs[real.sigma[k]]
@@ -102,15 +108,15 @@ def agent_run(sc: Scenario, design, T: int, real: FaultRealization) -> dict[str,
         new = {}
         for i in sc.ids:
             if i in absent:
-                new[i] = (x[i], eta[i], w[i])
+                new[i] = row[i]
                 continue
             nb = [j for j in neighbours(g, i) if (j, i) not in dropped]
             vals = [lead[k - delay.get((j, i), 0)] if j == 0 else past[k - delay.get((j, i), 0)][j] for j in nb]
-            wv = laws.consensus_term(w[i], vals) if nb else np.zeros_like(w[i])
-            new[i] = laws.follower_advance(fb[i], of, A0, mu, x[i], eta[i], w[i], outs[i], wv)
-        for i in sc.ids:
-            x[i], eta[i], w[i] = new[i]
-        past.append(dict(w))
+            w = row[i][:, cut[i].w]
+            wv = laws.consensus_term(w, vals) if nb else np.zeros_like(w)
+            new[i] = laws.follower_step(fb[i], A0, mu, row[i], wv)
+        row = new
+        past.append({i: row[i][:, cut[i].w].copy() for i in sc.ids})
         lead.append(laws.leader_step(A0, lead[k]))
     out = {key: np.array(v) for key, v in rec.items()}
     out["x0"] = np.concatenate(lead)

@@ -3,9 +3,8 @@
 Under ``--on-agent-loss continue`` a follower whose row of step k never comes is declared absent
 from k on. The model (the simulator's, ``fault_realization``): an absent follower holds the state
 of its absence's first step, computed by its ordinary step from k - 1. The follower did not send
-that state, so the clock computes it as the follower would: the same functions
-(``laws.follower_emit``, ``laws.consensus_term``, ``laws.follower_advance``) with G = 1, from its
-record row of step k - 1 and the w(k-1) of the in-neighbours it used then -- the same bits. The
+that state, so the clock computes it as the follower would: the same laws
+(``laws.consensus_term``, then ``laws.follower_step``) with G = 1, from its record row of step k - 1 and the w(k-1) of the in-neighbours it used then -- the same bits. The
 row of step k is then what the follower would have filed (u included; the record shows u = NaN
 while it is absent, as the simulator's does).
 """
@@ -28,12 +27,8 @@ def held_row(sc: Scenario, shapes: Shapes, gains: FollowerGains, mu: float, fid:
     f = sc.follower(fid)
     of = sc.controller == "output"
     K3 = gains.K3 if of else np.zeros((f.n, f.q))
-    fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, gains.K1, gains.K2, K3)])
-    s = shapes.row_slices(fid)
-    w, x = prev[None, s.w].copy(), prev[None, s.x].copy()
-    eta = prev[None, s.eta].copy() if of else np.zeros((1, f.n))
-    out = laws.StepOut(prev[None, s.y].copy(), prev[None, s.u].copy())
+    fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, gains.K1, gains.K2, K3)], of)
+    row = prev[None].copy()
+    w = row[:, shapes.row_slices(fid).w]
     wv = laws.consensus_term(w, [v[None, :] for v in nbr_w]) if nbr_w else np.zeros_like(w)
-    x, eta, w = laws.follower_advance(fb, of, np.ascontiguousarray(sc.leader.A), float(mu), x, eta, w, out, wv)
-    now = laws.follower_emit(fb, of, x, eta, w)
-    return np.concatenate(shapes.row_parts(w, x, eta if of else None, now.y, now.u), axis=1)[0]
+    return laws.follower_step(fb, np.ascontiguousarray(sc.leader.A), float(mu), row, wv)[0]

@@ -16,43 +16,30 @@ Shapes: n_i = n, leader n0, inputs m, outputs q. Step k -> k+1 for follower i:
     w_i(k+1)  = A_0 w_i(k) + mu A_0 w_vi(k)  computed as  A_0 (w_i(k) + mu w_vi(k))
     x_0(k+1)  = A_0 x_0(k)
 
-Each group of sums of products is one product with a block matrix (``FollowerBatch.YU_SF``,
-``YU_OF``, ``AB``, ``STEP_OF``): the same laws, one kernel call instead of two or three, which is
-what a step of 3-vectors costs (zero blocks add exact zeros; once a value has overflowed to inf,
-they turn it into nan instead).
+Each group of sums of products is one product with a block matrix (``FollowerBatch.EMIT``,
+``PLANT``): the same laws, one kernel call instead of two or three, which is what a step of
+3-vectors costs (zero blocks add exact zeros; once a value has overflowed to inf, they turn it
+into nan instead). The block matrices act on the follower's record row as it is laid out
+(``record.rows``: ``[w | x | eta | y | u]``, eta under output feedback only): [y | u] from the row's
+head [w | x | eta], [x | eta](k+1) from its tail [x | eta | y | u]. So an agent keeps its state *in*
+the row and steps it with ``out=`` views, no array assembled per step, and the simulator hands the
+laws the same entries, assembled: the same products of the same numbers.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import numpy as np
 
 
-def matvec(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+def matvec(M: np.ndarray, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """M x per batch element: M (G, r, c) or (r, c), x (G, c) -> (G, r).
 
     ``np.matvec`` (numpy >= 2.2) computes every slice with the same kernel whatever G is.
     """
-    return np.matvec(M, x)
-
-
-def plant_step(fb: "FollowerBatch", output_feedback: bool, x: np.ndarray, eta: np.ndarray,
-               u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(x(k+1), eta(k+1)): the plant and, under output feedback, the local observer.
-
-        x(k+1)   = A x + B u                      = [A B] [x; u]
-        eta(k+1) = (A - K3 C) eta + B u + K3 y    = [F B K3] [eta; u; y]
-
-    Under output feedback both in one product, [[A 0 B 0], [0 F B K3]] [x; eta; u; y] (the zero
-    blocks add exact zeros; on 3-vectors a product is mostly per-call cost). Under state feedback
-    eta stays as it is. -> (G, n), (G, n)."""
-    if output_feedback:
-        xe = matvec(fb.STEP_OF, np.concatenate((x, eta, u, y), axis=-1))
-        n = x.shape[-1]
-        return xe[:, :n], xe[:, n:]
-    return matvec(fb.AB, np.concatenate((x, u), axis=-1)), eta
+    return np.matvec(M, x, out=out)
 
 
 def consensus_term(w_self: np.ndarray, slots: list[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -84,9 +71,23 @@ def consensus_term(w_self: np.ndarray, slots: list[np.ndarray] | np.ndarray) -> 
     return np.zeros_like(w_self) if acc is None else acc
 
 
-def distributed_observer_step(A0: np.ndarray, mu: float, w: np.ndarray, wv: np.ndarray) -> np.ndarray:
-    """w(k+1) = A0 w + mu A0 w_v = A0 (w + mu w_v). A0 (n0, n0), w and wv (G, n0)."""
-    return matvec(A0, w + mu * wv)
+def distributed_observer_step(A0: np.ndarray, mu: float, w: np.ndarray, wv: np.ndarray,
+                              out: np.ndarray | None = None) -> np.ndarray:
+    """w(k+1) = A0 w + mu A0 w_v = A0 (w + mu w_v). A0 (n0, n0), w and wv (G, n0) -> (G, n0), into
+    ``out`` when given."""
+    return matvec(A0, w + mu * wv, out)
+
+
+def plant_step(fb: "FollowerBatch", tail: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """[x | eta](k+1) (eta under output feedback only) from the tail [x | eta | y | u] of the row of
+    step k, in one product with ``fb.PLANT``:
+
+        x(k+1)   = A x + B u                      [A 0 B] [x; y; u]           (state feedback)
+        eta(k+1) = (A - K3 C) eta + B u + K3 y    [[A 0 0 B], [0 F K3 B]] [x; eta; y; u]
+
+    (the zero blocks add exact zeros). tail (G, n (+ n) + q + m) -> (G, n (+ n)), into ``out``
+    when given (an agent's view of its next row)."""
+    return matvec(fb.PLANT, tail, out)
 
 
 def leader_step(A0: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -97,68 +98,62 @@ def leader_step(A0: np.ndarray, x0: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class FollowerBatch:
     """Model and gains of G followers with equal (n, m, q), stacked on axis 0: the block matrices
-    the laws multiply by (F = A - K3 C, K3 = 0 under state feedback) and A, B, C themselves."""
+    the laws multiply by, in the columns of the record row (module docstring), and A, B, C
+    themselves. F = A - K3 C; the eta blocks exist under output feedback only."""
 
     A: np.ndarray   # (G, n, n)
     B: np.ndarray   # (G, n, m)
     C: np.ndarray   # (G, q, n)
-    YU_SF: np.ndarray  # (G, q + m, n + n0) = [[C 0], [K1 K2]]: [y; u] from [x; w]
-    YU_OF: np.ndarray  # (G, q + m, 2n + n0) = [[C 0 0], [0 K1 K2]]: [y; u] from [x; eta; w]
-    AB: np.ndarray    # (G, n, n + m) = [A B]: x(k+1) from [x; u]
-    STEP_OF: np.ndarray  # (G, 2n, 2n + m + q) = [[A 0 B 0], [0 F B K3]]: [x; eta](k+1) from [x; eta; u; y]
+    EMIT: np.ndarray  # (G, q + m, n0 + n (+ n)) = [[0 C (0)], [K2 K1]] or [[0 C 0], [K2 0 K1]]: [y | u] from [w | x | eta]
+    PLANT: np.ndarray  # (G, n (+ n), n (+ n) + q + m) = [A 0 B] or [[A 0 0 B], [0 F K3 B]]: [x | eta](k+1) from [x | eta | y | u]
+    n0: int
+    """Entries of w: where a row's x starts."""
+    head: int
+    """Entries of the row's head [w | x | eta]: where y starts."""
 
     @staticmethod
-    def stack(models: list[tuple[np.ndarray, ...]]) -> "FollowerBatch":
-        """From [(A, B, C, K1, K2, K3), ...] of equal shapes. The laws use the block matrices: one
-        product per law, since on large batches each product costs per slice, not per flop."""
+    def stack(models: list[tuple[np.ndarray, ...]], output_feedback: bool) -> "FollowerBatch":
+        """From [(A, B, C, K1, K2, K3), ...] of equal shapes (K3 unused under state feedback). The
+        laws use the block matrices: one product per law, since on large batches each product
+        costs per slice, not per flop."""
         A, B, C, K1, K2, K3 = (np.ascontiguousarray(np.stack(a)) for a in zip(*models))
-        F = np.ascontiguousarray(A - np.matmul(K3, C))
-        cat = lambda *ms: np.ascontiguousarray(np.concatenate(ms, axis=-1))  # noqa: E731
         G, q, n = C.shape
-        zC, zK = np.zeros((G, q, K2.shape[2])), np.zeros((G, K1.shape[1], n))
-        return FollowerBatch(A=A, B=B, C=C,
-                             YU_SF=np.concatenate((cat(C, zC), cat(K1, K2)), axis=1),
-                             YU_OF=np.concatenate((cat(C, np.zeros((G, q, n)), zC), cat(zK, K1, K2)), axis=1),
-                             AB=cat(A, B),
-                             STEP_OF=np.concatenate((cat(A, np.zeros_like(A), B, np.zeros_like(K3)),
-                                                     cat(np.zeros_like(A), F, B, K3)), axis=1))
+        m, n0 = K2.shape[1], K2.shape[2]
+        z = lambda r, c: np.zeros((G, r, c))  # noqa: E731
+        row = lambda *ms: np.concatenate(ms, axis=-1)  # noqa: E731
+        if output_feedback:
+            F = A - np.matmul(K3, C)
+            emit = np.concatenate((row(z(q, n0), C, z(q, n)), row(K2, z(m, n), K1)), axis=1)
+            plant = np.concatenate((row(A, z(n, n), z(n, q), B), row(z(n, n), F, K3, B)), axis=1)
+        else:
+            emit = np.concatenate((row(z(q, n0), C), row(K2, K1)), axis=1)
+            plant = row(A, z(n, q), B)
+        return FollowerBatch(A=A, B=B, C=C, EMIT=np.ascontiguousarray(emit), PLANT=np.ascontiguousarray(plant),
+                             n0=n0, head=emit.shape[2])
 
 
-class StepOut(NamedTuple):
-    """What one step emits at time k (before advancing). A NamedTuple: built once per step by
-    every agent, and cheaper to build than a frozen dataclass."""
-
-    y: np.ndarray  # (G, q)
-    u: np.ndarray  # (G, m)
-
-
-def follower_emit(fb: FollowerBatch, output_feedback: bool, x: np.ndarray, eta: np.ndarray,
-                  w: np.ndarray) -> StepOut:
-    """y(k) = C x(k) and u(k) = K1 z(k) + K2 w(k) from the state at step k (no neighbour data
-    needed), z = x (state feedback) or eta (output feedback), in one product:
-    [y; u] = [[C 0], [K1 K2]] [x; w] or [[C 0 0], [0 K1 K2]] [x; eta; w]. The zero blocks add
-    exact zeros (an agent's step is mostly per-call overhead: one product instead of two)."""
-    if output_feedback:
-        yu = matvec(fb.YU_OF, np.concatenate((x, eta, w), axis=-1))
-    else:
-        yu = matvec(fb.YU_SF, np.concatenate((x, w), axis=-1))
-    q = fb.C.shape[1]
-    return StepOut(yu[:, :q], yu[:, q:])
+def follower_emit(fb: FollowerBatch, head: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """[y | u](k): y(k) = C x(k) and u(k) = K1 z(k) + K2 w(k), z = x (state feedback) or eta (output
+    feedback), from the head [w | x | eta] of the row of step k (no neighbour data needed), in one
+    product with ``fb.EMIT``. head (G, fb.head) -> (G, q + m), into ``out`` when given (an agent's
+    view of the same row: the row is then complete)."""
+    return matvec(fb.EMIT, head, out)
 
 
-def follower_advance(fb: FollowerBatch, output_feedback: bool, A0: np.ndarray, mu: float,
-                     x: np.ndarray, eta: np.ndarray, w: np.ndarray, out: StepOut, wv: np.ndarray,
-                     on_w: Callable[[np.ndarray], None] | None = None
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One step k -> k+1 of G followers: (x, eta, w) at k+1 from the state at k, what it emitted
-    (``follower_emit``) and the consensus term w_v(k) (``consensus_term``). An agent process calls
-    it with G = 1; the simulator calls its two laws itself, the observer for all N followers at
-    once and the plant per group of equal shapes: each row is computed alike, so the same bits.
-
-    w(k+1) is computed first and handed to ``on_w`` (an agent sends it to its neighbours before it
-    updates its plant: the two computations are independent, so the order changes no bit)."""
-    w_next = distributed_observer_step(A0, mu, w, wv)
+def follower_step(fb: FollowerBatch, A0: np.ndarray, mu: float, row: np.ndarray, wv: np.ndarray,
+                  on_w: Callable[[np.ndarray], None] | None = None) -> np.ndarray:
+    """One step k -> k+1 of G followers: the row of step k+1, from the row of step k (G, width)
+    and the consensus term w_v(k) (``consensus_term``), y and u of step k+1 included. w(k+1) is
+    computed first and handed to ``on_w`` (an agent sends it to its neighbours before it updates
+    its plant: the computations are independent, so the order changes no bit). An agent process
+    calls the three laws itself, into views of the rows it keeps; the simulator calls them on
+    every follower at once; this is the three in one, for whoever wants a whole step (the clock's
+    held state of a lost follower)."""
+    nxt = np.empty_like(row)
+    n0, head = fb.n0, fb.head
+    distributed_observer_step(A0, mu, row[:, :n0], wv, out=nxt[:, :n0])
     if on_w is not None:
-        on_w(w_next)
-    x_next, eta_next = plant_step(fb, output_feedback, x, eta, out.u, out.y)
-    return x_next, eta_next, w_next
+        on_w(nxt[:, :n0])
+    plant_step(fb, row[:, n0:], out=nxt[:, n0:head])
+    follower_emit(fb, nxt[:, :head], out=nxt[:, head:])
+    return nxt

@@ -77,7 +77,7 @@ class Stepper:
                 K3 = g.K3 if self.output_feedback else np.zeros((n, q))
                 models.append((f.A, f.B, f.C, g.K1, g.K2, K3))
             self.groups.append(_Group(ids=tuple(ids), rows=slice(start, start + len(ids)),
-                                      fb=laws.FollowerBatch.stack(models)))
+                                      fb=laws.FollowerBatch.stack(models, self.output_feedback)))
             start += len(ids)
             self.x.append(np.stack([xs[i] for i in ids]))
             self.eta.append(np.zeros((len(ids), n)))  # eta_i(0) = 0
@@ -88,12 +88,18 @@ class Stepper:
         self.tables = [neighbour_table(g, self.order) for g in sc.graphs]
         self.y: list[np.ndarray] = [np.empty(0)] * len(self.groups)
         self.u: list[np.ndarray] = [np.empty(0)] * len(self.groups)
+        self.yu: list[np.ndarray] = [np.empty(0)] * len(self.groups)
+        """[y | u] of each group, as ``laws.follower_emit`` gives it; y and u are views of it."""
         self.faults = None if faults is None else _Faulty(self, faults)
 
     def emit(self) -> None:
+        of = self.output_feedback
         for gi, g in enumerate(self.groups):
-            out = laws.follower_emit(g.fb, self.output_feedback, self.x[gi], self.eta[gi], self.w[g.rows])
-            self.y[gi], self.u[gi] = out.y, out.u
+            # the head of each follower's record row, [w | x | eta] (``laws.follower_emit``)
+            head = (self.w[g.rows], self.x[gi], self.eta[gi]) if of else (self.w[g.rows], self.x[gi])
+            yu = self.yu[gi] = laws.follower_emit(g.fb, np.concatenate(head, axis=1))
+            q = g.fb.C.shape[1]
+            self.y[gi], self.u[gi] = yu[:, :q], yu[:, q:]
 
     def advance(self, p: int, k: int = 0) -> None:
         """Every state from step k to k + 1 with graph p (k matters under a fault realization)."""
@@ -108,13 +114,19 @@ class Stepper:
         held = () if self.faults is None else self.faults.absent(k)
         if held:
             x_prev, eta_prev, w_prev = list(self.x), list(self.eta), self.w
-        # the agents' step (laws.follower_advance) in its two laws: the distributed observer for
-        # every follower at once (each w_i has the leader's size), the plant one group of equal
-        # shapes at a time; matvec computes each row alike whatever the batch, so the same bits
+        # the agents' step (laws.follower_step) in its laws: the distributed observer for every
+        # follower at once (each w_i has the leader's size), the plant one group of equal shapes at
+        # a time, from the tail of its rows [x | eta | y | u]; matvec computes each row alike
+        # whatever the batch, so the same bits
         w_next = laws.distributed_observer_step(self.A0, self.mu, self.w, wv)
+        of = self.output_feedback
         for gi, g in enumerate(self.groups):
-            self.x[gi], self.eta[gi] = laws.plant_step(g.fb, self.output_feedback, self.x[gi], self.eta[gi],
-                                                      self.u[gi], self.y[gi])
+            tail = (self.x[gi], self.eta[gi], self.yu[gi]) if of else (self.x[gi], self.yu[gi])
+            xe = laws.plant_step(g.fb, np.concatenate(tail, axis=1))
+            n = self.x[gi].shape[1]
+            self.x[gi] = xe[:, :n]
+            if of:
+                self.eta[gi] = xe[:, n:]
         self.w = w_next
         self.x0 = laws.leader_step(self.A0, self.x0)
         for gi, j, r in held:  # absent: the step just taken is undone for them (copies, same bits)

@@ -14,8 +14,8 @@ record rows at W = 64). No clock, no grants, no roll call, no checks: every step
 Zenoh and Python make it. ``--work``:
 
 - ``bare``: the state is a list of 3 floats; a step is a dict lookup, msgpack in and out, one put;
-- ``laws``: the same, plus poscon's own update laws on numpy rows (``laws.follower_emit``,
-  ``consensus_term``, ``follower_advance``, with the block matrices of ``paper-repaired``'s
+- ``laws``: the same, plus poscon's own update laws on a numpy record row (``laws.consensus_term``,
+  ``follower_step``, with the block matrices of ``paper-repaired``'s
   largest follower, output feedback): about the numpy work of a real follower step, without its
   bookkeeping, codec checks or record rows. It is no bound: a real run's smaller generated
   followers were seen faster than this (N = 100: 45-48 against 39-42 steps/s); ``bare`` is.
@@ -90,10 +90,11 @@ def agent(i: int, n: int, steps: int, endpoint: str, work: str, design_file: str
         design = read_design(Path(design_file), sc)  # computed once by the parent: no solver here
         f = max(sc.followers, key=lambda f: f.n)
         g = design.for_follower(f.id)
-        fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, g.K1, g.K2, g.K3)])
+        fb = laws.FollowerBatch.stack([(f.A, f.B, f.C, g.K1, g.K2, g.K3)], True)
         A0, mu = np.ascontiguousarray(sc.leader.A), float(design.mu)
-        state = [np.full((1, f.n), 0.5), np.zeros((1, f.n)), np.full((1, sc.leader.n), 0.5)]  # x, eta, w
-        wire = lambda: state[2][0].tolist()  # noqa: E731
+        row = np.full((1, fb.head + fb.EMIT.shape[1]), 0.5)  # the record row [w | x | eta | y | u]
+        state = [row]
+        wire = lambda: state[0][0, :fb.n0].tolist()  # noqa: E731
     else:
         state = [[0.5, 0.5, 0.5]]
         wire = lambda: state[0]  # noqa: E731
@@ -103,10 +104,9 @@ def agent(i: int, n: int, steps: int, endpoint: str, work: str, design_file: str
         while len(box := inbox.get(k, ())) == 2:
             del inbox[k]
             if work == "laws":
-                x, eta, w = state
-                out = laws.follower_emit(fb, True, x, eta, w)
-                wv = laws.consensus_term(w, [np.array(box[j])[None] for j in nbrs])
-                state[:] = laws.follower_advance(fb, True, A0, mu, x, eta, w, out, wv)
+                row = state[0]
+                wv = laws.consensus_term(row[:, :fb.n0], [np.array(box[j])[None] for j in nbrs])
+                state[0] = laws.follower_step(fb, A0, mu, row, wv)
             k += 1
             if k in marks:
                 cpu[k] = time.process_time()
