@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import msgpack
 import numpy as np
@@ -199,6 +200,27 @@ def test_encode_observer_state_is_encode_of_the_record(w, step):
     assert codec.encode_observer_state(RID, 2, step, a) == obs(step=step, w=w)
     rid, sender, s, row = codec.decode_observer(obs(step=step, w=w), SH, RID, 2)
     assert (rid, sender, s) == (RID, 2, step) and row.shape == (1, 3) and row.tobytes() == a.tobytes()
+
+
+def test_the_kept_packers_give_packb_bytes_in_every_thread_and_after_a_failure():
+    """``codec._pack`` keeps one msgpack Packer per thread: its bytes are ``packb``'s, threads
+    packing at once do not mix, and a pack that fails (an int >= 2**64) leaves nothing behind."""
+    bodies = [[VERSION, Tag.OBSERVER_STATE, RID, i, 10 * i, np.full(3, i / 7).tobytes()] for i in range(1, 400)]
+    want = [msgpack.packb(b, use_bin_type=True) for b in bodies]
+    with pytest.raises(ProtocolError, match="cannot encode ObserverState"):
+        codec.encode_observer_state(RID, 2, 2**64, np.ones(3))
+    assert codec.encode_observer_state(RID, 2, 5, np.ones(3)) == obs(step=5, w=(1.0, 1.0, 1.0))
+    got: dict[int, list[bytes]] = {}
+
+    def pack_all(t: int) -> None:
+        got[t] = [codec._pack(b) for _ in range(5) for b in bodies]
+
+    threads = [threading.Thread(target=pack_all, args=(t,)) for t in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(got[t] == want * 5 for t in range(4))
 
 
 @pytest.mark.parametrize("buf, why", [

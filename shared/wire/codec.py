@@ -18,6 +18,8 @@ Every failure is a ``ProtocolError`` whose ``reason`` is one of ``messages.DROP_
 
 from __future__ import annotations
 
+import struct
+import threading
 from math import isfinite as _isfinite
 from typing import Any, Callable, TypeVar
 
@@ -49,6 +51,19 @@ _UNPACK = dict(raw=False, use_list=True, strict_map_key=True, max_str_len=MAX_ST
                max_ext_len=0)
 
 
+_PACKERS = threading.local()
+
+
+def _pack(body: list) -> bytes:
+    """``msgpack.packb(body, use_bin_type=True)``, the same bytes, by a ``Packer`` of this thread's
+    own kept for the next call (``packb`` makes one per call: half the cost of a small message;
+    a Packer is not to be shared by threads). A failed pack leaves it empty for the next one."""
+    p = getattr(_PACKERS, "p", None)
+    if p is None:
+        p = _PACKERS.p = msgpack.Packer(use_bin_type=True)
+    return p.pack(body)
+
+
 def _vec(a: np.ndarray | None) -> bytes | None:
     if a is None:
         return None
@@ -72,7 +87,7 @@ def encode_observer_state(run_id: str, sender: int, step: int, w: np.ndarray) ->
     """``encode(ObserverState(run_id, sender, step, w))``, the same bytes, without building the
     record: the one message a follower sends every step. ``w`` (n0,) float64."""
     try:
-        return msgpack.packb([VERSION, Tag.OBSERVER_STATE, run_id, sender, step, _vec(w)], use_bin_type=True)
+        return _pack([VERSION, Tag.OBSERVER_STATE, run_id, sender, step, _vec(w)])
     except (OverflowError, TypeError, ValueError) as e:
         raise ProtocolError("malformed", f"cannot encode ObserverState: {e}") from None
 
@@ -102,7 +117,7 @@ def encode(msg: object) -> bytes:
     else:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     try:
-        return msgpack.packb(body, use_bin_type=True)
+        return _pack(body)
     except (OverflowError, TypeError, ValueError) as e:  # ints >= 2**64 raise OverflowError
         raise ProtocolError("malformed", f"cannot encode {type(msg).__name__}: {e}") from None
 
@@ -171,6 +186,18 @@ def _all_finite(a: np.ndarray) -> bool:
     return bool(np.isfinite(a).all())
 
 
+_ROW_STRUCTS: dict[int, struct.Struct] = {}
+"""n -> the ``struct`` of n little-endian float64 (n <= _SMALL): a short bin's floats as a tuple,
+for the finiteness check of the hot path, without a numpy call."""
+
+
+def _row_struct(n: int) -> struct.Struct:
+    st = _ROW_STRUCTS.get(n)
+    if st is None:
+        st = _ROW_STRUCTS[n] = struct.Struct(f"<{n}d")
+    return st
+
+
 def _floats(v: object, what: str, n: int) -> np.ndarray:
     """Exactly n finite float64 from a bin field (read-only view on the payload copy)."""
     if type(v) is not bytes:
@@ -211,10 +238,10 @@ def decode_observer(buf: bytes, shapes: Shapes, run_id: str | None, sender: int 
     n0 = shapes.n0
     if type(w) is not bytes or len(w) != 8 * n0:
         _floats(w, "w", n0)
-    a = np.frombuffer(w, dtype=_F8)
-    if not _all_finite(a):
+    a = np.ndarray((1, n0), _F8, w)  # read-only, on the payload's bytes (as np.frombuffer, in one call)
+    if not (all(map(_isfinite, _row_struct(n0).unpack(w))) if n0 <= _SMALL else np.isfinite(a).all()):
         raise ProtocolError("non_finite", "w has a non-finite entry")
-    return b[2], fid, step, a.reshape(1, n0)
+    return b[2], fid, step, a
 
 
 def decode_observer_state(buf: bytes, shapes: Shapes, run_id: str | None = None,
