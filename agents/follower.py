@@ -59,7 +59,7 @@ from poscon.shared.model.seeded import initial_states
 from poscon.shared.record.rows import Shapes
 from poscon.shared.sim import laws
 from poscon.shared.timesource import SYSTEM_TIME, TimeSource
-from poscon.shared.transport.base import Bus
+from poscon.shared.transport.base import Bus, Pub
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import MAX_LOST, MAX_WINDOW, VERSION, Grant, RecordBlock
 
@@ -77,7 +77,7 @@ class _RowViews(NamedTuple):
     w: np.ndarray        # (1, n0) w(k)
     w_vec: np.ndarray    # (n0,) w(k), for the wire
     w_next: np.ndarray   # (1, n0) w(k+1) in the other row
-    w_next_vec: np.ndarray
+    w_next_vec: np.ndarray  # (n0,) w(k+1), for the wire
     xe_next: np.ndarray  # (1, n (+ n)) [x | eta](k+1) in the other row
 
     @staticmethod
@@ -86,12 +86,19 @@ class _RowViews(NamedTuple):
         r, o = state[at:at + 1], state[nxt:nxt + 1]
         return _RowViews(row=state[at], head=r[:, :head], yu=r[:, head:], tail=r[:, n0:], w=r[:, :n0],
                          w_vec=state[at, :n0], w_next=o[:, :n0], w_next_vec=state[nxt, :n0], xe_next=o[:, n0:head])
+
+
 HEARD_STEPS = 64
 """Steps a follower remembers the states it heard, to tell a duplicate from a forgery."""
+REPEAT_STEPS = 16
+"""After its rejoin, a follower keeps the states it sends for this many steps and sends them again
+while it is stuck (``idle``): a peer's first states over links just made have, rarely, not arrived
+(deploy/RUNTIME.md, "Rejoin: the other direction"); a copy that did is counted a duplicate."""
 
 
 class FollowerAgent(AgentBase):
-    """One follower's state machine. Shapes: x, eta (1, n); w (1, n0); everything G = 1."""
+    """One follower's state machine. Its state: two record rows taking turns (``state``, views of
+    them in ``views``); everything G = 1."""
 
     role = "follower"
 
@@ -168,6 +175,11 @@ class FollowerAgent(AgentBase):
         self.dying: int | None = None
         """The crash step once its row is filed: the process waits for the clock to have it, then dies."""
         self.rejoining = rejoin
+        self.repeat_until = -1
+        """After a rejoin: the steps before this one keep their sent states in ``repeats``."""
+        self.repeats: dict[int, tuple[Pub, bytes]] = {}
+        """step -> (publisher, payload) of a state sent since the rejoin, until its step's successor
+        is complete at the clock (then nobody can wait for it)."""
         self.told_wait = -1
         """The step whose waits we last reported to the clock (``idle``)."""
 
@@ -208,7 +220,9 @@ class FollowerAgent(AgentBase):
                 del self.heard[s]
             self._forget_sigma(m.step - MAX_WINDOW)
             self.rejoining = False
+            self.repeat_until = m.step + REPEAT_STEPS
             self._pump()
+
     def _make_on_obs(self, j: int, p: int):
         shapes, rid, lock, drops, decode = self.shapes, self.run_id, self.lock, self.drops, codec.decode_observer
 
@@ -462,7 +476,10 @@ class FollowerAgent(AgentBase):
                 return
             pub = self.obs_pub.get(self.sigma[k])
             if pub is not None:
-                pub.put(codec.encode_observer_state(self.run_id, self.agent_id, k, w))
+                payload = codec.encode_observer_state(self.run_id, self.agent_id, k, w)
+                pub.put(payload)
+                if k < self.repeat_until:
+                    self.repeats[k] = (pub, payload)
             self.sent = k
 
     def _emit(self, k: int) -> None:
@@ -569,4 +586,16 @@ class FollowerAgent(AgentBase):
                 self._flush(wait=(self.k, tuple(self._missing(self.k))))
             elif self.nrec and stuck:
                 self._flush()
+            if stuck and self.repeats:
+                self._repeat()
             self.flushed_at = self.k
+
+    def _repeat(self) -> None:
+        """Send again the states kept since the rejoin that someone may still wait for: of the steps
+        from the last complete one on (a step after it complete means every follower has used
+        our state of the step before). Lock held."""
+        done = self.grant_first - 1
+        for s in [s for s in self.repeats if s < done]:
+            del self.repeats[s]
+        for pub, payload in self.repeats.values():
+            pub.put(payload)

@@ -233,6 +233,93 @@ def test_a_rejoiner_resumes_only_once_everyone_it_hears_from_has_seen_it():
     assert "wrong_sender" not in clock.drops.nonzero()
 
 
+class _Recorded:
+    """A bus that records what is put, per key, and hands the subscriber callbacks to the test."""
+
+    on_error = None
+
+    def __init__(self) -> None:
+        self.puts: dict[str, list[bytes]] = {}
+        self.subs: dict[str, object] = {}
+
+    def publisher(self, key: str):
+        box = self.puts.setdefault(key, [])
+        return type("Pub", (), {"put": lambda _self, payload: box.append(payload)})()
+
+    def subscribe(self, key: str, fn) -> None:
+        self.subs[key] = fn
+
+    def token(self, key: str) -> None:
+        pass
+
+    def watch(self, key: str, fn) -> None:
+        pass
+
+
+@pytest.mark.parametrize("rejoined", [True, False])
+def test_a_rejoiner_stuck_after_its_rejoin_sends_its_states_again(rejoined):
+    """Peers' first states over links just made have, rarely, not arrived (peer mode): a follower
+    stuck within REPEAT_STEPS of its rejoin sends again the states someone may still wait for
+    (steps from the last complete one on) and no others; a follower that never rejoined does not."""
+    from poscon.agents.follower import REPEAT_STEPS, FollowerAgent
+    from poscon.shared.model.seeded import switching_signal
+    from poscon.shared.wire.messages import Grant, Rejoin
+
+    sc = load_scenario(SC)
+    design = hand_design(sc, 0.2)
+    shapes = Shapes.of(sc)
+    T, fid, at = 120, 2, 41
+    sig = [int(p) for p in switching_signal(sc, T, None)]
+    bus = _Recorded()
+    a = FollowerAgent(sc, design.for_follower(fid), design.mu, fid, bus, RID, T, None, 1.0, rejoin=rejoined)
+    a.start()
+
+    def grant(first: int) -> None:
+        bus.subs[keys.grant(RID)](codec.encode(Grant(run_id=RID, upto=first + 4, first=first,
+                                                     sigma=tuple(sig[first:first + 5]), window=4)))
+
+    def sent() -> list[tuple[int, bytes]]:
+        return [(obs_step(shapes, p), p) for key, ps in bus.puts.items() if "/obs/" in key for p in ps]
+
+    def states_of(k: int) -> None:  # what follower fid's in-neighbours send for step k
+        for j, p in a.need[sig[k]]:
+            bus.subs[keys.observer(RID, j, p)](codec.encode_observer_state(RID, j, k, np.full(sc.leader.n, 0.5)))
+        if a.hears_leader[sig[k]]:
+            from poscon.shared.wire.messages import LeaderBlock
+            bus.subs[keys.leader(RID)](codec.encode(LeaderBlock(run_id=RID, first=k, x0=np.ones((1, sc.leader.n)),
+                                                                y0=np.ones((1, sc.leader.q)))))
+
+    if rejoined:
+        grant(at - 1)
+        row = np.full(shapes.row_width(fid), 0.25)
+        bus.subs[keys.rejoin(RID, fid)](codec.encode(Rejoin(run_id=RID, sender=fid, step=at, row=row)))
+    else:  # a follower of the run from step 0, at the same step
+        grant(0)
+        for k in range(at):
+            if k % 4 == 0:
+                grant(k)
+            states_of(k)
+        grant(at - 1)
+    assert a.k == at and a.failure is None, a.failure
+    first = sent()
+    a.idle()
+    a.idle()  # the step has not moved since the last call: stuck
+    if not rejoined:
+        assert sent() == first  # nothing again
+        return
+    assert [k for k, _ in first] == [at] and sent() == first * 2  # w(41) once more, the same bytes
+    states_of(at)
+    states_of(at + 1)
+    assert a.k == at + 2
+    grant(at + 2)  # step 42 complete at the clock: everyone has used w(41); w(42) may still be waited for
+    before = len(sent())
+    a.idle()
+    a.idle()
+    again = sent()[before:]
+    assert sorted(k for k, _ in again) == [at + 1, at + 2], again
+    assert a.repeat_until == at + REPEAT_STEPS and max(a.repeats) < a.repeat_until
+
+
 def test_the_leader_lost_stops_the_run_even_under_continue():
     sc = load_scenario(SC)
     run = MemoryRun(sc, hand_design(sc, 0.2), T=120, window=4, deadline=0.5, on_agent_loss="continue",
