@@ -4,9 +4,10 @@ Under ``--on-agent-loss continue`` a follower whose row of step k never comes is
 from k on. The model (the simulator's, ``fault_realization``): an absent follower holds the state
 of its absence's first step, computed by its ordinary step from k - 1. The follower did not send
 that state, so the clock computes it as the follower would: the same laws
-(``laws.consensus_term``, then ``laws.follower_step``) with G = 1, from its record row of step k - 1 and the w(k-1) of the in-neighbours it used then -- the same bits. The
-row of step k is then what the follower would have filed (u included; the record shows u = NaN
-while it is absent, as the simulator's does).
+(``laws.consensus_term``, then ``laws.follower_step``) with G = 1, from its record row of step
+k - 1 and the w(k-1) of the in-neighbours it used then -- the same bits. The row of step k is
+then what the follower would have filed (u included; the record shows u = NaN while it is
+absent, as the simulator's does).
 """
 
 from __future__ import annotations
