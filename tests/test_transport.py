@@ -169,6 +169,16 @@ def test_the_lease_is_poscons_unless_the_file_or_a_zenoh_set_says_otherwise(tmp_
     assert (get(conf, "transport/link/tx/lease"), get(conf, "transport/link/tx/keep_alive")) == (1000, 4)
 
 
+@pytest.mark.parametrize("mode, qos", [("peer", True), ("client", False), ("router", False)])
+def test_router_topologies_run_without_qos_unless_a_file_or_a_zenoh_set_says(mode, qos, tmp_path):
+    assert get(zenoh_config(RuntimeOptions(mode=mode)), "transport/unicast/qos/enabled") is qos
+    f = tmp_path / "z.json5"
+    f.write_text(f"{{ mode: '{mode}' }}", encoding="utf-8")
+    assert get(zenoh_config(RuntimeOptions(config=f)), "transport/unicast/qos/enabled") is True  # Zenoh's default
+    on = RuntimeOptions(mode=mode, zenoh_set=(("transport/unicast/qos/enabled", "true"),))
+    assert get(zenoh_config(on), "transport/unicast/qos/enabled") is True
+
+
 @pytest.mark.parametrize("mode", ["client", "router"])
 def test_only_a_peer_gets_the_default_listen_endpoint(mode):
     assert get(zenoh_config(RuntimeOptions(mode=mode)), "listen/endpoints") == get(zenoh.Config(), "listen/endpoints")

@@ -51,7 +51,8 @@ def zenoh_config(opts: RuntimeOptions, *, identity: str | None = None,
     """The session config, in this order (a later step wins over an earlier one):
 
     1. the ``--config`` file, if any; without one: multicast scouting off (runs are joined by
-       explicit endpoints, gossip links the peers), timestamping off, 16 kB link batches;
+       explicit endpoints, gossip links the peers), timestamping off, 16 kB link batches, and in
+       a router or client session (router topologies) no QoS;
     2. ``--mode`` (without it: the file's mode, else peer), the message size cap (always), and a
        link lease of ``LEASE_MS`` unless the file sets one (a file's lease equal to Zenoh's
        default counts as unset: ``--zenoh-set`` sets any value);
@@ -74,6 +75,12 @@ def zenoh_config(opts: RuntimeOptions, *, identity: str | None = None,
         # 64 kB cut the buffers of every link, which matters in a mesh of 50 peers.
         conf.insert_json5("transport/link/tx/batch_size", str(LINK_BATCH))
         conf.insert_json5("transport/link/rx/buffer_size", str(LINK_BATCH))
+        if json.loads(conf.get_json("mode")) in ("router", "client"):
+            # poscon sets no priorities: one transmit queue per link instead of Zenoh's eight.
+            # Where a router forwards every state (N = 100, 5 interleaved pairs of runs):
+            # 103-114 steps/s with QoS, 105-123 without (deploy/RUNTIME.md); a link has QoS only
+            # if both ends do, so a peer keeps it
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
     conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_SIZE))
     if opts.config is None:
         # Zenoh's shared memory maps a 16 MiB pool into every process that receives a message over

@@ -89,11 +89,14 @@ def _free_port() -> int:
 
 def run_argv(router: str, scenario: str, steps: int, out: Path, run_id: str, transport: str) -> list[str]:
     """The command line of one run with ``router`` (clock: ``poscon run``; clock-fork: ``poscon
-    run --spawn fork``; process: ``poscon launch``)."""
+    run --spawn fork``; process: ``poscon launch``); ``clock...:PATH=VALUE`` adds ``--zenoh-set
+    PATH=VALUE`` (to compare a Zenoh setting, interleaved)."""
     cli = [sys.executable, "-m", "poscon.coordinator.cli"]
+    router, _, setting = router.partition(":")
     if router in ("clock", "clock-fork"):
         return cli + ["run", scenario, "--steps", str(steps), "--out", str(out), "--run-id", run_id, "--rerun", "off",
-                      "--mode", "router", "--transport", transport, "--spawn", "fork" if router == "clock-fork" else "exec"]
+                      "--mode", "router", "--transport", transport, "--spawn", "fork" if router == "clock-fork" else "exec",
+                      *(["--zenoh-set", setting] if setting else [])]
     placement = out.parent / f"{run_id}.toml"
     placement.write_text(PLACEMENT.format(scenario=scenario, steps=steps, out=out, run_id=run_id, port=_free_port()))
     return cli + ["launch", str(placement), "--rerun", "off"]
@@ -204,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--routers", default="clock", help="clock (poscon run --mode router), clock-fork (the same "
                     "with --spawn fork), process (poscon launch, router = \"process\"), or several, "
-                    "comma-separated: interleaved (default clock)")
+                    "comma-separated: interleaved (default clock); clock[-fork]:PATH=VALUE adds --zenoh-set PATH=VALUE")
     ap.add_argument("--transport", choices=("unix", "tcp"), default="unix", help="links of the clock-router runs")
     ap.add_argument("--helics", action="store_true", help="also run HELICS (tcp core) at the same N")
     ap.add_argument("--helics-steps", type=int, default=300)
