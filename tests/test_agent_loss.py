@@ -233,6 +233,14 @@ def test_a_rejoiner_resumes_only_once_everyone_it_hears_from_has_seen_it():
     assert "wrong_sender" not in clock.drops.nonzero()
 
 
+class _RecordedPub:
+    def __init__(self, box: list[bytes]) -> None:
+        self.box = box
+
+    def put(self, payload: bytes) -> None:
+        self.box.append(payload)
+
+
 class _Recorded:
     """A bus that records what is put, per key, and hands the subscriber callbacks to the test."""
 
@@ -242,9 +250,8 @@ class _Recorded:
         self.puts: dict[str, list[bytes]] = {}
         self.subs: dict[str, object] = {}
 
-    def publisher(self, key: str):
-        box = self.puts.setdefault(key, [])
-        return type("Pub", (), {"put": lambda _self, payload: box.append(payload)})()
+    def publisher(self, key: str) -> _RecordedPub:
+        return _RecordedPub(self.puts.setdefault(key, []))
 
     def subscribe(self, key: str, fn) -> None:
         self.subs[key] = fn
@@ -263,7 +270,7 @@ def test_a_rejoiner_stuck_after_its_rejoin_sends_its_states_again(rejoined):
     (steps from the last complete one on) and no others; a follower that never rejoined does not."""
     from poscon.agents.follower import REPEAT_STEPS, FollowerAgent
     from poscon.shared.model.seeded import switching_signal
-    from poscon.shared.wire.messages import Grant, Rejoin
+    from poscon.shared.wire.messages import Grant, LeaderBlock, Rejoin
 
     sc = load_scenario(SC)
     design = hand_design(sc, 0.2)
@@ -285,7 +292,6 @@ def test_a_rejoiner_stuck_after_its_rejoin_sends_its_states_again(rejoined):
         for j, p in a.need[sig[k]]:
             bus.subs[keys.observer(RID, j, p)](codec.encode_observer_state(RID, j, k, np.full(sc.leader.n, 0.5)))
         if a.hears_leader[sig[k]]:
-            from poscon.shared.wire.messages import LeaderBlock
             bus.subs[keys.leader(RID)](codec.encode(LeaderBlock(run_id=RID, first=k, x0=np.ones((1, sc.leader.n)),
                                                                 y0=np.ones((1, sc.leader.q)))))
 
