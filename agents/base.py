@@ -74,6 +74,8 @@ class AgentBase:
         self.sigma: dict[int, int] = {}
         """step -> graph, for the open steps and the last MAX_WINDOW ones (``_forget_sigma``)."""
         self.sigma_floor = 0
+        self.per_step: tuple[dict, ...] = (self.sigma,)
+        """The step-keyed dicts ``_forget_sigma`` trims with sigma (a subclass adds its own)."""
         self.started_at: float | None = None
         self.last_heard = time.monotonic()
         self.end: End | None = None
@@ -158,10 +160,13 @@ class AgentBase:
         anything else of the grant is used."""
 
     def _forget_sigma(self, before: int) -> None:
-        """Forget sigma(s) for s < before, also when a later grant repeats it: memory stays O(W)
-        whatever T (a dict entry per step would grow with the run)."""
+        """Forget sigma(s) for s < before (and what ``per_step`` holds of those steps), also when a
+        later grant repeats it: memory stays O(W) whatever T (a dict entry per step would grow with
+        the run). Called every step by a follower: one step at a time, a few dict pops."""
+        per_step = self.per_step
         for s in range(self.sigma_floor, before):
-            self.sigma.pop(s, None)
+            for d in per_step:
+                d.pop(s, None)
         self.sigma_floor = max(self.sigma_floor, before)
 
     def _on_end(self, payload: bytes) -> None:

@@ -168,6 +168,7 @@ class FollowerAgent(AgentBase):
         """(k, since when) while step k waits for a neighbour state (``--link-timeout`` only)."""
         self.lost_at: dict[int, frozenset[int]] = {}
         """step -> the in-neighbours given up on at that step."""
+        self.per_step = (self.sigma, self.links_at, self.lost_at)
         self.lost: list[tuple[int, int]] = []
         """(k, j) given up on and not yet sent to the clock."""
         self.crash_at = frozenset(crash_at)
@@ -358,13 +359,6 @@ class FollowerAgent(AgentBase):
                 cut = sorted(old.cut.union(cut))
             self.links_at[k] = links_for(self.links_cache, self.nbrs[p], p, k, cut, late)
 
-    def _forget_sigma(self, before: int) -> None:
-        if self.links_at or self.lost_at:
-            for s in range(self.sigma_floor, before):
-                self.links_at.pop(s, None)
-                self.lost_at.pop(s, None)
-        super()._forget_sigma(before)
-
     def _on_grant_locked(self) -> None:
         self.flush_every = max(1, self.window // 4)
         if self.dying is not None:
@@ -540,12 +534,7 @@ class FollowerAgent(AgentBase):
         self.inbox.pop(k - self.keep, None)
         self.heard.pop(k - HEARD_STEPS, None)
         self.lead.pop(k - self.keep, None)
-        floor = self.sigma_floor
-        if floor == k - MAX_WINDOW and not self.links_at and not self.lost_at:
-            self.sigma.pop(floor, None)  # ``_forget_sigma``'s usual case: one step
-            self.sigma_floor = floor + 1
-        else:
-            self._forget_sigma(k + 1 - MAX_WINDOW)
+        self._forget_sigma(k + 1 - MAX_WINDOW)
         v = self.views[self.at]
         if nb:
             # one (1, n0) row per neighbour, in summation order: the simulator's sum, bit for bit

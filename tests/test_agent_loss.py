@@ -29,6 +29,7 @@ from poscon.shared.sim.simulator import simulate
 from poscon.shared.wire import codec, keys
 from poscon.shared.wire.messages import VERSION, Ready
 from tests.memory_run import RID, MemoryRun, assert_prefix_of
+from tests.stub_bus import StubBus
 from tests.test_protocol import hand_design
 from tests.test_runtime import CLI, assert_same_record, launch, run_processes, summary, wait_gone
 
@@ -233,36 +234,6 @@ def test_a_rejoiner_resumes_only_once_everyone_it_hears_from_has_seen_it():
     assert "wrong_sender" not in clock.drops.nonzero()
 
 
-class _RecordedPub:
-    def __init__(self, box: list[bytes]) -> None:
-        self.box = box
-
-    def put(self, payload: bytes) -> None:
-        self.box.append(payload)
-
-
-class _Recorded:
-    """A bus that records what is put, per key, and hands the subscriber callbacks to the test."""
-
-    on_error = None
-
-    def __init__(self) -> None:
-        self.puts: dict[str, list[bytes]] = {}
-        self.subs: dict[str, object] = {}
-
-    def publisher(self, key: str) -> _RecordedPub:
-        return _RecordedPub(self.puts.setdefault(key, []))
-
-    def subscribe(self, key: str, fn) -> None:
-        self.subs[key] = fn
-
-    def token(self, key: str) -> None:
-        pass
-
-    def watch(self, key: str, fn) -> None:
-        pass
-
-
 @pytest.mark.parametrize("rejoined", [True, False])
 def test_a_rejoiner_stuck_after_its_rejoin_sends_its_states_again(rejoined):
     """Peers' first states over links just made have, rarely, not arrived (peer mode): a follower
@@ -277,7 +248,7 @@ def test_a_rejoiner_stuck_after_its_rejoin_sends_its_states_again(rejoined):
     shapes = Shapes.of(sc)
     T, fid, at = 120, 2, 41
     sig = [int(p) for p in switching_signal(sc, T, None)]
-    bus = _Recorded()
+    bus = StubBus()
     a = FollowerAgent(sc, design.for_follower(fid), design.mu, fid, bus, RID, T, None, 1.0, rejoin=rejoined)
     a.start()
 

@@ -4,7 +4,7 @@
     python tests/benchmarks/bench_follower_step.py            # every follower of the paper
     python tests/benchmarks/bench_follower_step.py --scenario paper-repaired --steps 50000
 
-A real ``FollowerAgent`` on a stand-in bus gets, for every step, the grants and the neighbour
+A real ``FollowerAgent`` on a stand-in bus (``tests/stub_bus.py``, keeping nothing) gets, for every step, the grants and the neighbour
 payloads it would receive (pre-encoded, as Zenoh would hand them over), and the time per step of
 its callbacks is measured: decode, bookkeeping, the ``laws`` calls, encode. What is left of a
 step's CPU in a real run is Zenoh, the kernel and cold caches (deploy/RUNTIME.md). Also a handy
@@ -17,6 +17,7 @@ import argparse
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -27,40 +28,17 @@ from poscon.shared.wire.messages import Grant, LeaderBlock
 from poscon.shared.model.load import load_scenario
 from poscon.shared.model.seeded import switching_signal
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from tests.stub_bus import StubBus  # noqa: E402
+
 RUN_ID = "bench"
 WINDOW = 64
-
-
-class _Pub:
-    def put(self, payload: bytes) -> None:
-        pass
-
-
-class _Bus:
-    """Publishers that discard, subscribers we call by key."""
-
-    on_error = None
-
-    def __init__(self) -> None:
-        self.subs: dict = {}
-
-    def publisher(self, key: str) -> _Pub:
-        return _Pub()
-
-    def subscribe(self, key: str, fn) -> None:
-        self.subs[key] = fn
-
-    def token(self, key: str) -> None:
-        pass
-
-    def watch(self, key: str, fn) -> None:
-        pass
 
 
 def one_run(sc, design, fid: int, T: int) -> float:
     """Microseconds per step of follower ``fid`` over T steps."""
     sig = switching_signal(sc, T, None)
-    bus = _Bus()
+    bus = StubBus(keep=False)
     a = FollowerAgent(sc, design.for_follower(fid), design.mu, fid, bus, RUN_ID, T, None, 2.0)
     a.start()
     w = np.linspace(0.1, 0.9, sc.leader.n)
